@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["fill_voids", "masked_gaussian", "complete_depth", "reject_outliers"]
+__all__ = ["fill_voids", "masked_gaussian", "complete_depth", "reject_outliers", "reject_far_from_median"]
 
 
 def fill_voids(values: np.ndarray, region: np.ndarray, *, max_iter: int = 10000) -> np.ndarray:
@@ -70,6 +70,30 @@ def reject_outliers(values: np.ndarray, region: np.ndarray, *, rel: float = 0.03
             med = np.nanmedian(stack, axis=0)
     bad = np.isfinite(z) & np.isfinite(med) & (np.abs(z - med) > rel * np.abs(med))
     return np.where(bad, np.nan, z)
+
+
+def reject_far_from_median(values: np.ndarray, *, rel_floor: float, k: float = 4.0) -> np.ndarray:
+    """Drop values farther than ``k`` robust deviations from the median of all finite values.
+
+    The robust deviation is ``max(1.4826 MAD, rel_floor * median)``: an object's relief is small
+    against its distance, so a cepstrum window far from the object's consensus is a wrong peak
+    even when it has no valid neighbour for :func:`reject_outliers` to compare with. Needs at least
+    three finite values (else returns ``values`` unchanged).
+
+    Parameters
+    ----------
+    values : array of depths (metres; NaN = void).
+    rel_floor : float, the smallest deviation, relative to the median (e.g. the cue's per-window noise).
+    k : float, the rejection threshold in robust deviations.
+    """
+    z = np.asarray(values, dtype=float)
+    fin = np.isfinite(z)
+    if fin.sum() < 3:
+        return z
+    med = float(np.median(z[fin]))
+    mad = 1.4826 * float(np.median(np.abs(z[fin] - med)))
+    tol = k * max(mad, rel_floor * abs(med))
+    return np.where(fin & (np.abs(z - med) <= tol), z, np.nan)
 
 
 def complete_depth(values: np.ndarray, region: np.ndarray, *, sigma: float = 1.0) -> np.ndarray:

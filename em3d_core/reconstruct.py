@@ -59,7 +59,7 @@ from scipy import ndimage
 
 from em3d_core import stokes as st
 from em3d_core.camera import Camera, Reconstruction
-from em3d_core.completion import complete_depth, reject_outliers
+from em3d_core.completion import complete_depth, reject_far_from_median, reject_outliers
 from em3d_core.continuity import Continuity, dolp_continuity
 from em3d_core.depth_cue import DepthCue, diffraction_depth, s0_sliding_sum
 from em3d_core.disambiguation import (choose_family, depth_normals, reference_angles, reference_vector,
@@ -499,6 +499,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             if np.any(inside & region_cells & cue.valid):                # (else: windows centred on it)
                 vals = np.where(inside, vals, np.nan)
             vals = reject_outliers(vals, region_cells)
+            vals = reject_far_from_median(np.where(region_cells, vals, np.nan), rel_floor=cfg.cue_sigma_rel)
         vals = np.where(region_cells, vals, np.nan)
         seg_windows[k] = int(np.isfinite(vals).sum())
         if seg_windows[k] == 0:
@@ -714,15 +715,9 @@ def _prior_windows(seg: np.ndarray, cue: DepthCue, b: int, cfg: Reconstruction
     """
     inside = _cell_fractions(seg, cue, b, 1.0) > 0.9
     vals = reject_outliers(np.where(inside & cue.valid, cue.depth_m, np.nan), inside)
+    vals = reject_far_from_median(vals, rel_floor=cfg.cue_sigma_rel)
     gi, gj = np.nonzero(np.isfinite(vals))
-    z = vals[gi, gj]
-    if z.size >= 3:
-        med = float(np.median(z))
-        mad = 1.4826 * float(np.median(np.abs(z - med)))
-        tol = 4 * max(mad, cfg.cue_sigma_rel * med)
-        keep = np.abs(z - med) <= tol
-        gi, gj, z = gi[keep], gj[keep], z[keep]
-    return gi, gj, z
+    return gi, gj, vals[gi, gj]
 
 
 def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: np.ndarray,

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from em3d_core.completion import complete_depth, fill_voids, reject_outliers
+from em3d_core.completion import complete_depth, fill_voids, reject_far_from_median, reject_outliers
 
 
 def test_fill_voids_interpolates_a_ramp_and_stays_in_region(rng):
@@ -25,3 +25,18 @@ def test_reject_outliers_drops_isolated_wrong_depths():
     z[3, 3] = 1.5
     out = reject_outliers(z, np.ones((7, 7), bool))
     assert np.isnan(out[3, 3]) and np.isfinite(out).sum() == 48
+
+
+def test_far_from_median_drops_an_isolated_wrong_window_and_keeps_relief():
+    # a tilted plane's windows (0.78-0.82 m, a relief well above the 0.5 % noise floor) with one
+    # isolated wrong cepstrum peak at 1.23 m and voids
+    z = np.linspace(0.78, 0.82, 16).reshape(4, 4)
+    z[0, 1] = 1.23
+    z[2, 2] = np.nan
+    out = reject_far_from_median(z, rel_floor=0.005)
+    assert np.isnan(out[0, 1]) and np.isnan(out[2, 2])
+    keep = np.isfinite(z) & (z < 1.0)
+    np.testing.assert_array_equal(out[keep], z[keep])
+    # fewer than three values: nothing to vote with, nothing dropped
+    two = np.array([0.8, 1.2, np.nan])
+    np.testing.assert_array_equal(reject_far_from_median(two, rel_floor=0.005), two)
