@@ -87,14 +87,28 @@ def _log_spectrum(patches: np.ndarray, *, eps_rel: float, window: bool, workers:
     x = x - x.mean(axis=(-2, -1), keepdims=True)
     if window:
         x *= _hann2(h, w, np.float32)
-    spec = sfft.rfft2(x, workers=workers or -1)
-    p = spec.real ** 2 + spec.imag ** 2
-    floor = eps_rel * p.mean(axis=(-2, -1), keepdims=True) + np.float32(1e-30)
+    spec = sfft.rfft2(x, workers=workers or -1, overwrite_x=True)
+    p = np.multiply(spec.real, spec.real)
+    p += spec.imag * spec.imag
+    del spec
+    # means over the spectrum and over its outer band as dot products with weight vectors (einsum:
+    # no gathered copy, and faster than BLAS for this shape)
+    flat = p.reshape(-1, p.shape[-2] * p.shape[-1])
+    w_all, w_outer = _band_weights(h, w)
+    lead = p.shape[:-2] + (1, 1)
+    floor = eps_rel * np.einsum("ij,j->i", flat, w_all).reshape(lead) + np.float32(1e-30)
     if noise_floor > 0:
-        outer = _outer_band(h, w)
-        noise = np.mean(p[..., outer], axis=-1)[..., None, None]
-        floor = np.maximum(floor, np.float32(noise_floor) * noise)
-    return np.log(p + floor)
+        floor = np.maximum(floor, np.float32(noise_floor) * np.einsum("ij,j->i", flat, w_outer).reshape(lead))
+    p += floor.astype(np.float32)
+    return np.log(p, out=p)
+
+
+@functools.lru_cache(maxsize=16)
+def _band_weights(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Weights (float32, h (w // 2 + 1) each) of the mean over the rfft2 grid and over its outer band."""
+    outer = _outer_band(h, w).ravel()
+    return (np.full(outer.size, 1.0 / outer.size, dtype=np.float32),
+            (outer / outer.sum()).astype(np.float32))
 
 
 @functools.lru_cache(maxsize=16)
@@ -258,8 +272,12 @@ def cepstrum_rotation_batch(patches: np.ndarray, *, sep_min_px: float, sep_max_p
     logp = _log_spectrum(x, eps_rel=eps_rel, window=True, workers=workers, noise_floor=noise_floor)
     if smooth_sigma_px > 0:
         logp *= _gaussian_transfer(h, w, smooth_sigma_px)
-    cep = sfft.irfft2(logp, s=(h, w), workers=workers or -1)   # real "complex cepstrum", origin at [0, 0]
+    # real "complex cepstrum", origin at [0, 0]: irfft2 as its two 1-D passes, in place on one complex
+    # copy (half the time of scipy's irfft2 on these stacks; the same transform)
+    tmp = sfft.ifft(logp.astype(np.complex64), axis=-2, workers=workers or -1, overwrite_x=True)
     del logp
+    cep = sfft.irfft(tmp, n=w, axis=-1, workers=workers or -1, overwrite_x=True)
+    del tmp
     if suppress_axes:
         centre = cep[:, 0, 0].copy()
         cep[:, 0, :] -= np.median(cep[:, 0, 1:], axis=1)[:, None]
@@ -268,7 +286,7 @@ def cepstrum_rotation_batch(patches: np.ndarray, *, sep_min_px: float, sep_max_p
     flat = cep.reshape(n, -1)
     ring = _ring(h, w, sep_min_px, sep_max_px)
     # search one half-plane only (the other is its mirror): v > 0, or v == 0 and u > 0
-    cand = flat[:, ring.half_idx]
+    cand = np.take(flat, ring.half_idx, axis=1)         # (C-contiguous, unlike flat[:, idx])
     cand *= cand
     j = np.argmax(cand, axis=1)
     rows = np.arange(n)
@@ -299,15 +317,15 @@ def cepstrum_rotation_batch(patches: np.ndarray, *, sep_min_px: float, sep_max_p
     # a genuine peak is a local maximum (not the ring's edge on the slope of the central blob)
     local_max = np.all(p0[None] >= np.stack(list(nb.values())), axis=0)
 
-    # strongest other peak: the ring minus discs around +d and -d
-    allv = flat[:, ring.full_idx]
-    allv *= allv
-    rv, ru = ring.vf[None, :], ring.uf[None, :]
+    # strongest other peak: the ring minus discs around +d and -d. The cepstrum of the (real, even)
+    # log spectrum is centro-symmetric, so the searched half plane holds every value of the ring
+    # once (the other half mirrors it, and a pixel q is near +-d exactly when -q is)
+    rv, ru = ring.vf[ring.half][None, :], ring.uf[ring.half][None, :]
     e2 = np.float32(excl ** 2)
     near = (((rv - dv[:, None]) ** 2 + (ru - du[:, None]) ** 2) <= e2) | \
            (((rv + dv[:, None]) ** 2 + (ru + du[:, None]) ** 2) <= e2)
-    allv[near] = 0.0
-    other = allv.max(axis=1)
+    cand[near] = 0.0
+    other = cand.max(axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         conf = np.where(p0 > 0, 1.0 - other / p0, 0.0)
     conf = np.clip(conf, 0.0, 1.0)

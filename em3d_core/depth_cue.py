@@ -22,7 +22,7 @@ import numpy as np
 from em3d_core.camera import Calibration, Camera, Reconstruction, depth_from_angle
 from em3d_core.cepstrum import cepstrum_rotation_batch
 
-__all__ = ["DepthCue", "s0_sliding_sum", "window_starts", "texture_snr", "diffraction_depth"]
+__all__ = ["DepthCue", "s0_sliding_sum", "window_starts", "texture_snr", "texture_snr_grid", "diffraction_depth"]
 
 _CHUNK = 512  # windows per batch of FFTs (bounds memory: 512 x 96 x 96 float32 ~ 19 MB per buffer)
 
@@ -126,6 +126,60 @@ def texture_snr(patches: np.ndarray, *, gain_e_per_count: float, read_noise_e: f
     return np.where(var_noise > 0, snr, np.inf)
 
 
+def _row_block_sums(a: np.ndarray, bounds: np.ndarray, *, square: bool = False) -> np.ndarray:
+    """float64 sums of the rows ``[bounds[i], bounds[i + 1])`` of ``a`` (or of its squares, in float64)."""
+    step = np.diff(bounds)
+    if step.size and np.all(step == step[0]):             # regular window grid: one reshape
+        blk = a[bounds[0]:bounds[-1]].reshape(step.size, int(step[0]), a.shape[1])
+        if square:
+            return np.einsum("ijk,ijk->ik", blk, blk, dtype=np.float64)
+        return blk.sum(axis=1, dtype=np.float64)
+    sub = a[bounds[0]:bounds[-1]]
+    if square:
+        sub = np.square(sub, dtype=np.float64)
+    return np.add.reduceat(sub, bounds[:-1] - bounds[0], axis=0, dtype=np.float64)
+
+
+def _window_sums(blocks: np.ndarray, bounds: np.ndarray, starts: np.ndarray, win: int, axis: int) -> np.ndarray:
+    """Sums over ``[s, s + win)`` (for each s of ``starts``) from the sums ``blocks`` over the
+    intervals between consecutive ``bounds`` along ``axis`` (differences of their running sum)."""
+    zero = np.zeros_like(np.take(blocks, [0], axis=axis))
+    run = np.concatenate([zero, np.cumsum(blocks, axis=axis)], axis=axis)
+    return (np.take(run, np.searchsorted(bounds, starts + win), axis=axis)
+            - np.take(run, np.searchsorted(bounds, starts), axis=axis))
+
+
+def texture_snr_grid(img: np.ndarray, starts_v: np.ndarray, starts_u: np.ndarray, win: int, *,
+                     gain_e_per_count: float, read_noise_e: float, pixels_summed: int = 4) -> np.ndarray:
+    """:func:`texture_snr` of every ``win`` x ``win`` window of ``img`` at the given starts, (gv, gu).
+
+    The same statistic (to rounding: one-pass float64 sums instead of numpy's two-pass variance;
+    exact sums for integer-valued frames) from window sums of the samples, of the two-column
+    differences and of their squares: every sample is read once, not once per overlapping window.
+    """
+    x = np.asarray(img, dtype=np.float32)
+    d = x[:, 2:] - x[:, :-2]                               # float32, as in texture_snr
+    bv = np.unique(np.concatenate([starts_v, starts_v + win]))
+    bu = np.unique(np.concatenate([starts_u, starts_u + win]))
+    bu_d = np.unique(np.concatenate([starts_u, starts_u + win - 2]))
+
+    def window_sum(a: np.ndarray, cols_bounds: np.ndarray, width: int, square: bool = False) -> np.ndarray:
+        rows = _row_block_sums(a, bv, square=square)                          # (nb, W)
+        cols = np.add.reduceat(rows[:, cols_bounds[0]:cols_bounds[-1]], cols_bounds[:-1] - cols_bounds[0], axis=1)
+        cols = _window_sums(cols, cols_bounds, starts_u, width, 1)            # (nb, gu)
+        return _window_sums(cols, bv, starts_v, win, 0)                       # (gv, gu)
+
+    n_x, n_d = float(win * win), float(win * (win - 2))
+    mean = np.maximum(window_sum(x, bu, win) / n_x, 0.0)
+    md = window_sum(d, bu_d, win - 2) / n_d
+    var_d = np.maximum(window_sum(d, bu_d, win - 2, square=True) / n_d - md ** 2, 0.0)
+    g = float(gain_e_per_count)
+    var_noise = mean / g + pixels_summed * (read_noise_e / g) ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        snr = var_d / (2 * var_noise) - 1.0
+    return np.where(var_noise > 0, snr, np.inf)
+
+
 def _ring(cal: Calibration, settings: Reconstruction) -> tuple[float, float]:
     sep = float(cal.lobe_separation_px)
     return settings.ring_min_factor * sep, settings.ring_max_factor * sep
@@ -184,10 +238,12 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
             pk = cepstrum_rotation_batch(patches, sep_min_px=r_min, sep_max_px=r_max,
                                          smooth_sigma_px=cfg.cepstrum_smooth_px, workers=workers)
             ang[a:b], sep[a:b], conf[a:b] = pk.angle_rad, pk.separation_px, pk.confidence
-            snr[a:b] = texture_snr(patches, gain_e_per_count=gain, read_noise_e=sensor.read_noise_e)
     raw_depth = depth_from_angle(ang, cal).reshape(gv, gu) if n else np.zeros((gv, gu))
     conf = conf.reshape(gv, gu)
-    snr = snr.reshape(gv, gu)
+    if n:
+        snr = texture_snr_grid(img, sv, su, win, gain_e_per_count=gain, read_noise_e=sensor.read_noise_e)
+    else:
+        snr = snr.reshape(gv, gu)
     ok = (conf >= cfg.confidence_threshold) & (snr >= cfg.min_texture_snr)
     depth = np.where(ok, raw_depth, np.nan)
     centre = (win - 1) / 2 + offset_px

@@ -49,3 +49,17 @@ def test_window_grid_is_centred():
     st = window_starts(100, 30, 20)
     assert st.tolist() == [5, 25, 45, 65]
     assert window_starts(20, 30, 10).size == 0
+
+
+@pytest.mark.parametrize("win, stride", [(96, 48), (64, 40)])
+def test_window_grid_texture_snr_matches_the_per_patch_statistic(rng, win, stride):
+    """The fast window-grid statistic (running sums) equals texture_snr of the extracted patches."""
+    from em3d_core.depth_cue import texture_snr, texture_snr_grid
+
+    img = np.rint(4000 * texture(rng, (300, 340), contrast=0.3)).astype(np.float32) + rng.normal(0, 3, (300, 340)).astype(np.float32)
+    sv, su = window_starts(img.shape[0], win, stride), window_starts(img.shape[1], win, stride)
+    view = np.lib.stride_tricks.sliding_window_view(img, (win, win))
+    vv, uu = np.meshgrid(sv, su, indexing="ij")
+    ref = texture_snr(view[vv.ravel(), uu.ravel()], gain_e_per_count=0.3, read_noise_e=2.5).reshape(sv.size, su.size)
+    got = texture_snr_grid(img, sv, su, win, gain_e_per_count=0.3, read_noise_e=2.5)
+    np.testing.assert_allclose(got, ref, rtol=1e-9)
