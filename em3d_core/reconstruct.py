@@ -176,16 +176,23 @@ def check_frame(raw: np.ndarray, camera: Camera, *, path: str | None = None) -> 
 
 # ------------------------------------------------------------------------------------------ helpers
 def _grid_rays(camera: Camera, shape: tuple[int, int], binning: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Normalized coordinates x, y (h, w) of the working-grid pixel centres and unit rays (h, w, 3)."""
+    """Normalized coordinates x, y (h, w) of the working-grid pixel centres and unit rays (h, w, 3).
+
+    The rays are a (h, w, 3) view of a (3, h, w) array: each component is contiguous (the per-pixel
+    arithmetic on them runs on whole planes). Same values as ``stack([x, y, 1]) / norm``.
+    """
     cu, cv = camera.principal_point_px
     f = camera.focal_px
     off = (binning - 1) / 2
     u = (binning * np.arange(shape[1]) + off - cu) / f
     v = (binning * np.arange(shape[0]) + off - cv) / f
     x, y = np.meshgrid(u, v)
-    d = np.stack([x, y, np.ones_like(x)], axis=-1)
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    return x, y, d
+    planes = np.empty((3,) + x.shape)
+    nrm = np.sqrt(x * x + y * y + 1.0)          # np.linalg.norm's sum order: same bits
+    np.divide(x, nrm, out=planes[0])
+    np.divide(y, nrm, out=planes[1])
+    np.divide(1.0, nrm, out=planes[2])
+    return x, y, np.moveaxis(planes, 0, -1)
 
 
 def _seg_block_mean(seg: np.ndarray, d: int, fill: float, make=None) -> np.ndarray:
@@ -212,21 +219,67 @@ def _seg_block_mean(seg: np.ndarray, d: int, fill: float, make=None) -> np.ndarr
 
 
 def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray) -> np.ndarray:
-    """``sfp.normals_from_angles(theta, phi, view_dirs=rays)`` (same arithmetic, same bits), component
-    by component: no (h, w, 3) temporaries but the output (a full frame's normals in a fifth of the time).
+    """``sfp.normals_from_angles(theta, phi, view_dirs=rays)``, component by component on contiguous
+    planes (no (h, w, 3) temporaries but the output), the sines and cosines in float32
+    (:func:`_cos_sin32`): the same normals to ~1e-7.
     """
-    d = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
-    dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
+    r = [np.ascontiguousarray(rays[..., i]) for i in range(3)]
+    nrm = np.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])          # np.linalg.norm's sum order
+    dx, dy, dz = r[0] / nrm, r[1] / nrm, r[2] / nrm
     if np.any(dz <= -1 + 1e-12):
         raise ValueError("view directions must point forward (d_z > -1)")
     q = 1 / (1 + dz)
-    st, ct = np.sin(theta), np.cos(theta)
-    a, b = st * np.cos(phi), st * np.sin(phi)
+    ct, st = _cos_sin32(theta)
+    cp, sp = _cos_sin32(phi)
+    a, b = st * cp, st * sp
+    a, b, ct = a.astype(np.float64), b.astype(np.float64), ct.astype(np.float64)
+    # a (1 - dx dx q) + b (-dx dy q) + ct (-dx) etc., written with exact negations (same bits)
+    xyq = dx * dy
+    xyq *= q
+    bxy = b * xyq
+    axy = a * xyq
+    del xyq
     out = np.empty(theta.shape + (3,))
-    out[..., 0] = a * (1 - dx * dx * q) + b * (-dx * dy * q) + ct * -dx
-    out[..., 1] = a * (-dx * dy * q) + b * (1 - dy * dy * q) + ct * -dy
-    out[..., 2] = a * -dx + b * -dy + ct * -dz
+    t = dx * dx
+    t *= q
+    np.subtract(1, t, out=t)
+    t *= a
+    t -= bxy
+    t -= ct * dx
+    out[..., 0] = t
+    t = dy * dy
+    t *= q
+    np.subtract(1, t, out=t)
+    t *= b
+    np.subtract(t, axy, out=t)
+    t -= ct * dy
+    out[..., 1] = t
+    np.multiply(a, dx, out=t)
+    np.negative(t, out=t)
+    t -= b * dy
+    t -= ct * dz
+    out[..., 2] = t
     return out
+
+
+def _cos_sin32(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of an angle map, evaluated in float32 (float32 arrays).
+
+    numpy's float32 sin/cos are vectorized, ~15x faster than float64 on a full frame; their error
+    (~1e-7) is that of the float32 AoLP/DoLP they are applied to.
+    """
+    a32 = np.asarray(a, dtype=np.float32)
+    return np.cos(a32), np.sin(a32)
+
+
+def _dolp_vector(dolp: np.ndarray, aolp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(dolp cos 2 aolp, dolp sin 2 aolp)`` (float32): the normalized linear Stokes vector, whose
+    block means give a coarse grid's DoLP-weighted AoLP."""
+    c, s = _cos_sin32(2 * np.asarray(aolp, dtype=np.float32))
+    d = np.asarray(dolp, dtype=np.float32)
+    c *= d
+    s *= d
+    return c, s
 
 
 def _polarization(raw: np.ndarray, camera: Camera, method: str, cfg: Reconstruction
@@ -272,6 +325,51 @@ def _to_grid(cells: np.ndarray, rv: np.ndarray, ru: np.ndarray, *, order: int = 
     return ndimage.map_coordinates(np.asarray(cells, dtype=np.float64), [V, U], order=order, mode="nearest")
 
 
+def _lerp_axis(a: np.ndarray, c: np.ndarray, axis: int) -> np.ndarray:
+    """Linear interpolation of ``a`` along ``axis`` at fractional indices ``c`` (clamped to the ends)."""
+    n = a.shape[axis]
+    if n == 1:
+        return np.repeat(a, c.size, axis=axis)
+    c = np.clip(np.asarray(c, dtype=np.float64), 0, n - 1)
+    i0 = np.minimum(c.astype(np.intp), n - 2)              # c >= 0: truncation is floor
+    f = c - i0
+    a0, a1 = np.take(a, i0, axis=axis), np.take(a, i0 + 1, axis=axis)
+    f = f[:, None] if axis == 0 else f
+    return a0 + f * (a1 - a0)
+
+
+def _bilinear_grid(a: np.ndarray, rv: np.ndarray, ru: np.ndarray) -> np.ndarray:
+    """``a`` (gv, gu) bilinearly at every (rv[i], ru[j]): (rv.size, ru.size), edge values beyond.
+
+    The same values as ``ndimage.map_coordinates(a, meshgrid(rv, ru), order=1, mode="nearest")``
+    (to rounding), separably: along the columns on the coarse rows, then along the rows -- a few
+    passes over the output instead of a general per-point interpolation.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    rv, ru = np.asarray(rv, dtype=np.float64), np.asarray(ru, dtype=np.float64)
+    if rv.size == 0 or ru.size == 0:
+        return np.zeros((rv.size, ru.size))
+    # only the coarse rows the output reaches
+    lo = int(np.clip(np.floor(rv.min()), 0, a.shape[0] - 1))
+    hi = int(np.clip(np.ceil(rv.max()), 0, a.shape[0] - 1)) + 1
+    cols = _lerp_axis(a[lo:hi], ru, 1)
+    return _lerp_axis(cols, rv - lo, 0)
+
+
+def _fill_box(out: np.ndarray, seg: np.ndarray, cells: np.ndarray, rv: np.ndarray, ru: np.ndarray) -> None:
+    """``out[seg] = cells`` bilinearly at (rv, ru) (the working grid's cell coordinates), in place.
+
+    Only the bounding box of ``seg`` is interpolated.
+    """
+    rows = np.flatnonzero(seg.any(axis=1))
+    if rows.size == 0:
+        return
+    cols = np.flatnonzero(seg.any(axis=0))
+    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    vals = _bilinear_grid(cells, rv[box[0]], ru[box[1]])
+    np.copyto(out[box], vals, where=seg[box])
+
+
 def _nearest_cells(cells: np.ndarray, rv: np.ndarray, ru: np.ndarray) -> np.ndarray:
     """The value of the nearest cell at every working-grid pixel (cells (gv, gu) -> (h, w))."""
     a = np.asarray(cells)
@@ -283,13 +381,34 @@ def _nearest_cells(cells: np.ndarray, rv: np.ndarray, ru: np.ndarray) -> np.ndar
 
 
 def _cell_fractions(mask: np.ndarray, cue: DepthCue, binning: int, frac: float) -> np.ndarray:
-    """Share of each depth-cue window's central ``frac`` x ``frac`` part inside ``mask`` (gv, gu)."""
+    """Share of each depth-cue window's central ``frac`` x ``frac`` part inside ``mask`` (gv, gu).
+
+    The part is the ``size`` x ``size`` square (``size = round(window_px frac / binning)`` working
+    pixels) that ``ndimage.uniform_filter(mask, size, mode="constant")`` averages at the working-grid
+    pixel nearest the window centre (rows ``i - size // 2`` to ``i - size // 2 + size - 1``; outside
+    the grid counts as outside the mask). Exact pixel counts from running sums: one pass over the
+    mask, not a full-grid box filter sampled at the window centres.
+    """
     size = max(1, int(round(cue.window_px * frac / binning)))
-    m = ndimage.uniform_filter(mask.astype(np.float32), size=size, mode="constant")
+    h, w = mask.shape
     off = (binning - 1) / 2
-    iv = np.clip(np.rint((cue.centres_v - off) / binning).astype(int), 0, mask.shape[0] - 1)
-    iu = np.clip(np.rint((cue.centres_u - off) / binning).astype(int), 0, mask.shape[1] - 1)
-    return m[np.ix_(iv, iu)]
+    iv = np.clip(np.rint((cue.centres_v - off) / binning).astype(int), 0, h - 1)
+    iu = np.clip(np.rint((cue.centres_u - off) / binning).astype(int), 0, w - 1)
+    r0, r1 = np.clip(iv - size // 2, 0, h), np.clip(iv - size // 2 + size, 0, h)
+    c0, c1 = np.clip(iu - size // 2, 0, w), np.clip(iu - size // 2 + size, 0, w)
+    # column sums between consecutive window bounds (one pass), running sums to window sums, then
+    # the same along the rows of that small (h, gu) array
+    cb = np.unique(np.concatenate([c0, c1]))
+    m8 = np.asarray(mask, bool).view(np.uint8)
+    blocks = np.add.reduceat(m8[:, cb[0]:cb[-1]], cb[:-1] - cb[0], axis=1, dtype=np.int32) if cb.size > 1 \
+        else np.zeros((h, 0), np.int32)
+    run = np.zeros((h, cb.size), np.int32)
+    np.cumsum(blocks, axis=1, out=run[:, 1:])
+    cols = run[:, np.searchsorted(cb, c1)] - run[:, np.searchsorted(cb, c0)]          # (h, gu)
+    run_r = np.zeros((h + 1, cols.shape[1]), np.int32)
+    np.cumsum(cols, axis=0, out=run_r[1:])
+    counts = run_r[r1] - run_r[r0]
+    return (counts / float(size * size)).astype(np.float32)
 
 
 def _merge_segments_without_cue(labels: np.ndarray, cue: DepthCue, b: int) -> np.ndarray:
@@ -516,18 +635,17 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         # extend beyond the segment's cells (nearest) so that interpolation at its border stays its own
         ok = np.isfinite(filled)
         _, (iy, ix) = ndimage.distance_transform_edt(~ok, return_indices=True)
-        ext = filled[iy, ix]
-        iv, iu = np.nonzero(seg)
-        completed[iv, iu] = ndimage.map_coordinates(ext, [rv[iv], ru[iu]], order=1, mode="nearest")
+        _fill_box(completed, seg, filled[iy, ix], rv, ru)
     lap("completion")
 
     # 5 ---------------------------------------------------------------- normals of the depth, azimuth
     edge = ndimage.binary_erosion(labels > 0, iterations=2) if n_seg else np.zeros(shape, bool)
     joint: dict[int, float] = {}
     if improved:
+        pol_vec = _dolp_vector(dolp, aolp)
         phi, families, theta_diff, phi_diff, relax = _disambiguate_improved(aolp, dolp, labels, completed, camera,
-                                                                            b, cfg, cue.stride_px)
-        joint = (_disambiguate_joint(aolp, dolp, labels, phi, families, cue, camera, b, cfg)
+                                                                            b, cfg, cue.stride_px, pol_vec=pol_vec)
+        joint = (_disambiguate_joint(aolp, dolp, labels, phi, families, cue, camera, b, cfg, pol_vec=pol_vec)
                  if cfg.joint_azimuth else {})
         for k in list(families):
             if k not in joint:           # the joint solve's segments need no relaxation
@@ -630,7 +748,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
 
 
 def _disambiguate_improved(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, completed: np.ndarray,
-                           camera: Camera, b: int, cfg: Reconstruction, stride_px: int):
+                           camera: Camera, b: int, cfg: Reconstruction, stride_px: int,
+                           pol_vec: tuple[np.ndarray, np.ndarray] | None = None):
     """Azimuth per pixel (family per segment, smoothed depth reference, DoLP-weighted relaxation).
 
     The smooth fields (depth normals, reference vector, relaxation averages) live on a grid
@@ -641,7 +760,8 @@ def _disambiguate_improved(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarra
     -------
     phi (h, w), all NaN until ``relax(k)`` fills segment k; families {label: (family, score)};
     theta_diff and phi_diff (h, w, nearest-upsampled); ``relax``, the relaxation of one segment
-    (deferred: a segment the joint solve takes over needs none).
+    (deferred: a segment the joint solve takes over needs none). ``pol_vec``: :func:`_dolp_vector`
+    of (dolp, aolp) if already computed.
     """
     from em3d_core.continuity import block_mean
     from em3d_core.sfp import azimuth_candidates
@@ -653,8 +773,8 @@ def _disambiguate_improved(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarra
     xc, yc, rays_c = _grid_rays(camera, (hc, wc), b * c)
     td_c, pd_c = reference_angles(depth_normals(comp_c, xc, yc), rays_c)
     dolp_c = block_mean(dolp, c)
-    aolp_c = np.mod(0.5 * np.arctan2(block_mean(dolp * np.sin(2 * aolp), c),
-                                     block_mean(dolp * np.cos(2 * aolp), c)), np.pi)
+    dcos, dsin = _dolp_vector(dolp, aolp) if pol_vec is None else pol_vec
+    aolp_c = np.mod(0.5 * np.arctan2(block_mean(dsin, c), block_mean(dcos, c)), np.pi)
     sigma_ref = max(1.5, stride_px / (b * c))
     sigma_relax = max(1.0, stride_px / (4 * b * c))
     noise = 0.005
@@ -727,7 +847,8 @@ def _prior_windows(seg: np.ndarray, cue: DepthCue, b: int, cfg: Reconstruction
 
 def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: np.ndarray,
                         families: dict[int, tuple[str, float]], cue: DepthCue, camera: Camera, b: int,
-                        cfg: Reconstruction) -> dict[int, float]:
+                        cfg: Reconstruction, pol_vec: tuple[np.ndarray, np.ndarray] | None = None
+                        ) -> dict[int, float]:
     """Azimuth sign per segment from the joint polarization / cue-depth solve (improved method).
 
     For each segment with at least ``min_joint_windows`` cue windows on it, the log depth and the
@@ -739,6 +860,7 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
     Returns
     -------
     {label: prior misfit} for the segments so solved (the others keep the step-5 choice).
+    ``pol_vec``: :func:`_dolp_vector` of (dolp, aolp) if already computed.
     """
     from em3d_core.continuity import block_mean
     from em3d_core.polarization_depth import (dolp_noise_floor, dolp_reliability, reference_field,
@@ -747,14 +869,14 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
     h, w = labels.shape
     out: dict[int, float] = {}
     pol_cache: dict[int, tuple] = {}
-    dsin = dcos = None
+    dcos, dsin = pol_vec if pol_vec is not None else (None, None)
 
     def polarization(d: int):
         """DoLP, AoLP and the solve grid's coordinates at ``d`` (the same for every segment: once per d)."""
         nonlocal dsin, dcos
         if d not in pol_cache:
             if dsin is None:
-                dsin, dcos = dolp * np.sin(2 * aolp), dolp * np.cos(2 * aolp)
+                dcos, dsin = _dolp_vector(dolp, aolp)
             pol_cache[d] = (block_mean(dolp, d), 0.5 * np.arctan2(block_mean(dsin, d), block_mean(dcos, d)),
                             _solve_grid(labels.shape, b, d, camera))
         return pol_cache[d]
@@ -815,17 +937,20 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
         rx, ry = rx * seg_s, ry * seg_s
         # fill beyond the solved cells (nearest), then bilinear to the working grid
         _, (iy, ix) = ndimage.distance_transform_edt(~seg_s, return_indices=True)
-        rx, ry = rx[iy, ix], ry[iy, ix]
-        iv, iu = np.nonzero(seg)
-        cv = (iv - (d - 1) / 2) / d
-        cu = (iu - (d - 1) / 2) / d
-        gx = ndimage.map_coordinates(rx, [cv, cu], order=1, mode="nearest")
-        gy = ndimage.map_coordinates(ry, [cv, cu], order=1, mode="nearest")
-        # azimuth_candidates(aolp [+ pi/2], family="diffuse") without its (2, N) stack (the same arithmetic)
-        a_pi = (aolp[iv, iu] + (np.pi / 2 if fam == "specular" else 0.0)) + np.pi
-        cand0 = np.mod(a_pi, 2 * np.pi) - np.pi
-        pos = np.cos(cand0) * gx + np.sin(cand0) * gy >= 0
-        phi[iv, iu] = np.where(pos, cand0, np.mod(a_pi + np.pi, 2 * np.pi) - np.pi)
+        rows, cols = np.flatnonzero(seg.any(axis=1)), np.flatnonzero(seg.any(axis=0))
+        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        gx = _bilinear_grid(rx[iy, ix], (np.arange(h)[box[0]] - (d - 1) / 2) / d, (np.arange(w)[box[1]] - (d - 1) / 2) / d)
+        gy = _bilinear_grid(ry[iy, ix], (np.arange(h)[box[0]] - (d - 1) / 2) / d, (np.arange(w)[box[1]] - (d - 1) / 2) / d)
+        # azimuth_candidates(aolp [+ pi/2], family="diffuse") without its (2, N) stack (the same values:
+        # mod(a, 2 pi) for a in [0, 4 pi) is a or a - 2 pi, both exact)
+        a_pi = (aolp[box] + (np.pi / 2 if fam == "specular" else 0.0)) + np.pi
+        two_pi = 2 * np.pi
+        cand0 = np.where(a_pi >= two_pi, a_pi - two_pi, a_pi) - np.pi
+        a_pi += np.pi
+        cand1 = np.where(a_pi >= two_pi, a_pi - two_pi, a_pi) - np.pi
+        c0, s0 = _cos_sin32(cand0)
+        pos = c0 * gx + s0 * gy >= 0
+        np.copyto(phi[box], np.where(pos, cand0, cand1), where=seg[box])
         out[k] = res.misfit
     return out
 
@@ -878,8 +1003,8 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     d = max(int(cfg.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / 10000.0))))
     seg_s = _seg_block_mean(seg, d, 0.0) > 0.99
     dolp_s = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], dolp[bx], np.nan))
-    cx = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], np.cos(phi[bx]), np.nan))
-    cy = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], np.sin(phi[bx]), np.nan))
+    cx = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], _cos_sin32(phi[bx])[0], np.nan))
+    cy = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], _cos_sin32(phi[bx])[1], np.nan))
     phi_s = np.arctan2(cy, cx)
     seg_s &= np.isfinite(dolp_s) & np.isfinite(phi_s)
     if seg_s.sum() < 16:
@@ -1031,12 +1156,9 @@ def _integrate_improved(normals, completed, labels, solvable, camera: Camera, b:
             if not gk.any():
                 continue
             _, (iy, ix) = ndimage.distance_transform_edt(~gk, return_indices=True)
-            ext = logz[iy, ix]
             rv = (np.arange(h) - (d - 1) / 2) / d
             ru = (np.arange(w) - (d - 1) / 2) / d
-            seg = (labels == k) & solvable
-            iv, iu = np.nonzero(seg)
-            out[iv, iu] = ndimage.map_coordinates(ext, [rv[iv], ru[iu]], order=1, mode="nearest")
+            _fill_box(out, (labels == k) & solvable, logz[iy, ix], rv, ru)
         return np.exp(out)
     return np.exp(logz)
 
