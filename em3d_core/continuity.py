@@ -59,12 +59,31 @@ def block_mean(img: np.ndarray, factor: int, *, valid: np.ndarray | None = None)
     h, w = a.shape[0] // f, a.shape[1] // f
     a = a[:h * f, :w * f]
     if valid is None and np.isfinite(a.sum()):
-        return a.reshape(h, f, w, f).mean(axis=(1, 3), dtype=np.float64)
+        return _block_sum(a, f) / (f * f)
     ok = np.isfinite(a) if valid is None else (np.asarray(valid, bool)[:h * f, :w * f] & np.isfinite(a))
-    s = np.where(ok, a, 0.0).reshape(h, f, w, f).sum(axis=(1, 3))
-    c = ok.reshape(h, f, w, f).sum(axis=(1, 3))
+    s = _block_sum(np.where(ok, a, 0.0), f)
+    c = _block_sum(ok.view(np.uint8), f)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(c > 0, s / np.maximum(c, 1), np.nan)
+
+
+def _block_sum(a: np.ndarray, f: int) -> np.ndarray:
+    """float64 sums over the f x f blocks of ``a`` (shape a multiple of f).
+
+    The f rows of each block are added as whole rows first (contiguous), then the f columns: several
+    times faster than one reduction over a (h, f, w, f) view, whose inner loop is short and strided.
+    """
+    h, w = a.shape[0] // f, a.shape[1] // f
+    if f == 1:
+        return a.astype(np.float64)
+    rows = a.reshape(h, f, w * f).sum(axis=1, dtype=np.float64)            # (h, w f)
+    if f <= 4:
+        r3 = rows.reshape(h, w, f)
+        out = r3[:, :, 0].copy()
+        for j in range(1, f):
+            out += r3[:, :, j]
+        return out
+    return np.add.reduceat(rows, np.arange(0, w * f, f), axis=1)
 
 
 def dolp_continuity(dolp: np.ndarray, *, factor: int = 10, threshold: float = 0.15,
