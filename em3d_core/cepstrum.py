@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.fft as sfft
 
-__all__ = ["CepstrumPeak", "CepstrumPeaks", "power_cepstrum", "cepstrum_rotation", "cepstrum_rotation_batch"]
+__all__ = ["CepstrumPeak", "CepstrumPeaks", "power_cepstrum", "power_spectra", "pool_spectra", "cepstrum_rotation",
+           "cepstrum_rotation_batch"]
 
 
 @dataclass(frozen=True)
@@ -79,9 +80,12 @@ def _hann2(h: int, w: int, dtype: type) -> np.ndarray:
     return np.outer(np.hanning(h), np.hanning(w)).astype(dtype)
 
 
-def _log_spectrum(patches: np.ndarray, *, eps_rel: float, window: bool, workers: int | None,
-                  noise_floor: float = 0.0) -> np.ndarray:
-    """``log(|rFFT(w (x - mean))|^2 + eps)`` of each patch, (..., h, w // 2 + 1) float32."""
+def power_spectra(patches: np.ndarray, *, window: bool = True, workers: int | None = None) -> np.ndarray:
+    """``|rFFT(w (x - mean))|^2`` of each patch, (..., h, w // 2 + 1) float32 (``w``: 2-D Hann window).
+
+    The spectra whose logarithm the cepstrum transforms; :func:`pool_spectra` averages neighbouring
+    sub-images' spectra before that logarithm.
+    """
     x = np.asarray(patches, dtype=np.float32)
     h, w = x.shape[-2:]
     x = x - x.mean(axis=(-2, -1), keepdims=True)
@@ -90,7 +94,42 @@ def _log_spectrum(patches: np.ndarray, *, eps_rel: float, window: bool, workers:
     spec = sfft.rfft2(x, workers=workers or -1, overwrite_x=True)
     p = np.multiply(spec.real, spec.real)
     p += spec.imag * spec.imag
-    del spec
+    return p
+
+
+def pool_spectra(power_grid: np.ndarray) -> np.ndarray:
+    """Average the power spectra of neighbouring sub-images (Bartlett's method), binomial 3 x 3 weights.
+
+    Parameters
+    ----------
+    power_grid : (gv, gu, h, k) array
+        Power spectra (:func:`power_spectra`) of a regular grid of overlapping sub-images.
+
+    Returns
+    -------
+    (gv, gu, h, k) float32: at each cell ``sum w_ab P[i + a, j + b]`` with ``w = (1 2 1)^T (1 2 1) / 16``
+    (edges repeat the border cell).
+
+    Notes
+    -----
+    A texture's periodogram fluctuates like a chi-square of two degrees of freedom at every frequency
+    (speckle), and its logarithm fills the cepstrum with random peaks; through the blurred DH PSF at
+    the sensor's noise most single 96 px windows then fall below the confidence threshold. The DH
+    modulation ``cos^2(pi k . d)`` is the same in neighbouring windows (their depths differ little), the
+    speckle is not: averaging P before the log keeps the modulation and lowers the speckle variance
+    (about 4x for these weights with windows overlapping by half). The price is a coarser cue: each
+    estimate rests on about two strides around its window.
+    """
+    from scipy import ndimage
+
+    k = np.array([0.25, 0.5, 0.25], dtype=np.float32)
+    p = ndimage.correlate1d(np.asarray(power_grid, dtype=np.float32), k, axis=0, mode="nearest")
+    return ndimage.correlate1d(p, k, axis=1, mode="nearest")
+
+
+def _log_power(p: np.ndarray, h: int, w: int, *, eps_rel: float, noise_floor: float = 0.0) -> np.ndarray:
+    """``log(p + floor)`` in place (float32): ``floor`` = ``eps_rel`` x the spectrum's mean, or
+    ``noise_floor`` x its mean above 0.4 cycles/pixel where that is larger."""
     # means over the spectrum and over its outer band as dot products with weight vectors (einsum:
     # no gathered copy, and faster than BLAS for this shape)
     flat = p.reshape(-1, p.shape[-2] * p.shape[-1])
@@ -101,6 +140,14 @@ def _log_spectrum(patches: np.ndarray, *, eps_rel: float, window: bool, workers:
         floor = np.maximum(floor, np.float32(noise_floor) * np.einsum("ij,j->i", flat, w_outer).reshape(lead))
     p += floor.astype(np.float32)
     return np.log(p, out=p)
+
+
+def _log_spectrum(patches: np.ndarray, *, eps_rel: float, window: bool, workers: int | None,
+                  noise_floor: float = 0.0) -> np.ndarray:
+    """``log(|rFFT(w (x - mean))|^2 + eps)`` of each patch, (..., h, w // 2 + 1) float32."""
+    h, w = np.shape(patches)[-2:]
+    return _log_power(power_spectra(patches, window=window, workers=workers), h, w, eps_rel=eps_rel,
+                      noise_floor=noise_floor)
 
 
 @functools.lru_cache(maxsize=16)
@@ -198,7 +245,7 @@ def cepstrum_rotation(patch: np.ndarray, *, sep_min_px: float, sep_max_px: float
 def cepstrum_rotation_batch(patches: np.ndarray, *, sep_min_px: float, sep_max_px: float,
                             smooth_sigma_px: float = 1.0, exclusion_px: float | None = None,
                             suppress_axes: bool = True, eps_rel: float = 1e-6, noise_floor: float = 10.0,
-                            workers: int | None = None) -> CepstrumPeaks:
+                            workers: int | None = None, power: np.ndarray | None = None) -> CepstrumPeaks:
     """DH rotation angle, lobe separation and confidence of each patch of a stack.
 
     Parameters
@@ -231,6 +278,9 @@ def cepstrum_rotation_batch(patches: np.ndarray, *, sep_min_px: float, sep_max_p
         pure noise would otherwise fill the cepstrum with random peaks. 0 disables it.
     workers : int, optional
         Threads for the FFTs.
+    power : (N, h, w // 2 + 1) array, optional
+        Power spectra to use instead of those of ``patches`` (e.g. :func:`pool_spectra` of theirs);
+        ``patches`` then only flags constant patches.
 
     Returns
     -------
@@ -269,7 +319,12 @@ def cepstrum_rotation_batch(patches: np.ndarray, *, sep_min_px: float, sep_max_p
         e = np.zeros(0)
         return CepstrumPeaks(e, e, e, e, e, e, e)
 
-    logp = _log_spectrum(x, eps_rel=eps_rel, window=True, workers=workers, noise_floor=noise_floor)
+    if power is None:
+        logp = _log_spectrum(x, eps_rel=eps_rel, window=True, workers=workers, noise_floor=noise_floor)
+    else:
+        if np.shape(power) != (n, h, w // 2 + 1):
+            raise ValueError(f"power must be {(n, h, w // 2 + 1)}, got {np.shape(power)}")
+        logp = _log_power(np.array(power, dtype=np.float32), h, w, eps_rel=eps_rel, noise_floor=noise_floor)
     if smooth_sigma_px > 0:
         logp *= _gaussian_transfer(h, w, smooth_sigma_px)
     # real "complex cepstrum", origin at [0, 0]: irfft2 as its two 1-D passes, in place on one complex

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from em3d_core.camera import Calibration, Camera, Reconstruction, depth_from_angle
-from em3d_core.cepstrum import cepstrum_rotation_batch
+from em3d_core.cepstrum import cepstrum_rotation_batch, pool_spectra, power_spectra
 
 __all__ = ["DepthCue", "s0_sliding_sum", "window_starts", "texture_snr", "texture_snr_grid", "diffraction_depth"]
 
@@ -44,6 +44,8 @@ class DepthCue:
     centres_v, centres_u : (gv,), (gu,) window centres in frame pixel coordinates (row, col).
     window_px, stride_px : sub-image size and step (pixels).
     threshold : the confidence threshold applied.
+    pooled : whether each window's power spectrum was averaged with its neighbours' before the
+        cepstrum (:func:`em3d_core.cepstrum.pool_spectra`).
     """
 
     depth_m: np.ndarray
@@ -57,11 +59,18 @@ class DepthCue:
     window_px: int
     stride_px: int
     threshold: float
+    pooled: bool = False
 
     @property
     def valid(self) -> np.ndarray:
         """(gv, gu) bool: windows with a depth."""
         return np.isfinite(self.depth_m)
+
+    @property
+    def footprint_px(self) -> int:
+        """Side (frame pixels) of the square whose texture a window's estimate rests on: the window,
+        and with pooling its neighbours' up to one stride beyond on each side."""
+        return int(self.window_px + (2 * self.stride_px if self.pooled else 0))
 
     @property
     def coverage(self) -> float:
@@ -187,7 +196,7 @@ def _ring(cal: Calibration, settings: Reconstruction) -> tuple[float, float]:
 
 def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float = 0.5,
                       counts_8bit: bool = False, settings: Reconstruction | None = None,
-                      workers: int | None = None) -> DepthCue:
+                      workers: int | None = None, pool: bool = False) -> DepthCue:
     """Raw depth map from the cepstrum of overlapping windows of ``intensity``.
 
     Parameters
@@ -205,6 +214,10 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
         Overrides ``camera.reconstruction``.
     workers : int, optional
         FFT threads.
+    pool : bool
+        Average each window's power spectrum with its 3 x 3 neighbours' (binomial weights,
+        :func:`em3d_core.cepstrum.pool_spectra`) before the cepstrum: the improved method's cue. The
+        paper takes every sub-image alone (``False``).
 
     Returns
     -------
@@ -232,11 +245,21 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
         view = np.lib.stride_tricks.sliding_window_view(img, (win, win))
         vv, uu = np.meshgrid(sv, su, indexing="ij")
         vv, uu = vv.ravel(), uu.ravel()
-        for a in range(0, n, _CHUNK):
-            b = min(a + _CHUNK, n)
+        # batches of whole window rows (pooling needs the rows above and below: one halo row each side,
+        # so that every batch pools exactly as the whole grid would)
+        rows = max(1, _CHUNK // gu)
+        for r0 in range(0, gv, rows):
+            r1 = min(gv, r0 + rows)
+            a, b = r0 * gu, r1 * gu
             patches = view[vv[a:b], uu[a:b]]
+            power = None
+            if pool:
+                h0, h1 = max(0, r0 - 1), min(gv, r1 + 1)
+                grid = power_spectra(view[vv[h0 * gu:h1 * gu], uu[h0 * gu:h1 * gu]], workers=workers)
+                grid = pool_spectra(grid.reshape(h1 - h0, gu, *grid.shape[1:]))
+                power = grid[r0 - h0:r1 - h0].reshape(b - a, *grid.shape[2:])
             pk = cepstrum_rotation_batch(patches, sep_min_px=r_min, sep_max_px=r_max,
-                                         smooth_sigma_px=cfg.cepstrum_smooth_px, workers=workers)
+                                         smooth_sigma_px=cfg.cepstrum_smooth_px, workers=workers, power=power)
             ang[a:b], sep[a:b], conf[a:b] = pk.angle_rad, pk.separation_px, pk.confidence
     raw_depth = depth_from_angle(ang, cal).reshape(gv, gu) if n else np.zeros((gv, gu))
     conf = conf.reshape(gv, gu)
@@ -250,4 +273,4 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
     return DepthCue(depth_m=depth, raw_depth_m=raw_depth, confidence=conf, texture_snr=snr,
                     angle_rad=ang.reshape(gv, gu), separation_px=sep.reshape(gv, gu),
                     centres_v=sv + centre, centres_u=su + centre, window_px=win, stride_px=stride,
-                    threshold=float(cfg.confidence_threshold))
+                    threshold=float(cfg.confidence_threshold), pooled=bool(pool))

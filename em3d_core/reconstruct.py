@@ -380,6 +380,12 @@ def _nearest_cells(cells: np.ndarray, rv: np.ndarray, ru: np.ndarray) -> np.ndar
     return a[np.ix_(iv, iu)]
 
 
+def _inside_cells(seg: np.ndarray, cue: DepthCue, binning: int) -> np.ndarray:
+    """(gv, gu) bool: cue windows whose whole footprint (:attr:`DepthCue.footprint_px`, the pooled
+    neighbours' included) lies on ``seg``, but for 10 %."""
+    return _cell_fractions(seg, cue, binning, cue.footprint_px / cue.window_px) > 0.9
+
+
 def _cell_fractions(mask: np.ndarray, cue: DepthCue, binning: int, frac: float) -> np.ndarray:
     """Share of each depth-cue window's central ``frac`` x ``frac`` part inside ``mask`` (gv, gu).
 
@@ -569,7 +575,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
 
     # 2 ---------------------------------------------------------------- diffraction depth cue
     cue = diffraction_depth(s0_sliding_sum(raw, dark=dark_level(raw, camera)), camera,
-                            counts_8bit=raw.dtype == np.uint8 and camera.sensor.bit_depth > 8)
+                            counts_8bit=raw.dtype == np.uint8 and camera.sensor.bit_depth > 8,
+                            pool=improved and cfg.cue_pool_spectra)
     rv, ru = _cell_coords(cue, shape, b)
     lap("depth_cue")
 
@@ -614,7 +621,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         region_cells = _cell_fractions(seg, cue, b, 0.25) > 0.5          # window centre in the segment
         vals = cue.depth_m.copy()
         if improved:
-            inside = _cell_fractions(seg, cue, b, 1.0) > 0.9             # whole window on the object
+            inside = _inside_cells(seg, cue, b)             # whole window on the object
             if np.any(inside & region_cells & cue.valid):                # (else: windows centred on it)
                 vals = np.where(inside, vals, np.nan)
             vals = reject_outliers(vals, region_cells)
@@ -833,7 +840,7 @@ def _prior_windows(seg: np.ndarray, cue: DepthCue, b: int, cfg: Reconstruction
     windows farther than ``4 * cue_sigma_rel`` (robust, from the median absolute deviation) from the
     segment's median depth -- an object's relief is small against its distance.
     """
-    inside = _cell_fractions(seg, cue, b, 1.0) > 0.9
+    inside = _inside_cells(seg, cue, b)
     vals = reject_outliers(np.where(inside & cue.valid, cue.depth_m, np.nan), inside)
     vals = reject_far_from_median(vals, rel_floor=cfg.cue_sigma_rel)
     gi, gj = np.nonzero(np.isfinite(vals))
@@ -990,7 +997,7 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
 
     nan = (float("nan"), 0.0, "diffuse", float("nan"), False)
     seg = (labels == k) & np.isfinite(phi) & np.isfinite(dolp)
-    inside = _cell_fractions(seg, cue, b, 1.0) > 0.9
+    inside = _inside_cells(seg, cue, b)
     good = inside & cue.valid
     if good.sum() < 6:
         return nan

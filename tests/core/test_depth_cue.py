@@ -63,3 +63,49 @@ def test_window_grid_texture_snr_matches_the_per_patch_statistic(rng, win, strid
     ref = texture_snr(view[vv.ravel(), uu.ravel()], gain_e_per_count=0.3, read_noise_e=2.5).reshape(sv.size, su.size)
     got = texture_snr_grid(img, sv, su, win, gain_e_per_count=0.3, read_noise_e=2.5)
     np.testing.assert_allclose(got, ref, rtol=1e-9)
+
+
+def test_pool_spectra_is_a_binomial_average_over_the_grid():
+    from em3d_core.cepstrum import pool_spectra
+
+    p = np.zeros((5, 6, 4, 3), np.float32)
+    p[2, 3] = 16.0                                   # one cell's spectrum
+    out = pool_spectra(p)
+    np.testing.assert_allclose(out[1:4, 2:5, 0, 0], np.outer([1, 2, 1], [1, 2, 1]), rtol=1e-6)
+    assert out.sum() == pytest.approx(p.sum())       # weights sum to one (no border involved)
+    flat = np.full((3, 3, 4, 3), 2.5, np.float32)     # equal spectra stay what they are, borders included
+    np.testing.assert_allclose(pool_spectra(flat), flat)
+
+
+@pytest.mark.parametrize("z", [0.6, 1.4])
+def test_pooled_cue_keeps_more_windows_of_a_faint_texture(rng, z):
+    """Pooling neighbours' spectra (improved method) lowers the periodogram's speckle: on a faint texture
+    most single windows are voids, pooled ones give the depth (within 0.5 %)."""
+    raw, cam = plane_raw(rng, z, shape=(480, 480), contrast=0.05)      # texture/noise variance ~1
+    s0 = s0_sliding_sum(raw)
+    alone = diffraction_depth(s0, cam)
+    pooled = diffraction_depth(s0, cam, pool=True)
+    inner = pooled.depth_m[2:-2, 2:-2]               # pooled estimates clear of the convolution border
+    assert pooled.pooled and not alone.pooled and pooled.footprint_px == 96 + 2 * 48
+    assert np.isfinite(inner).mean() > 0.95 and np.isfinite(alone.depth_m[2:-2, 2:-2]).mean() < 0.8
+    assert abs(np.nanmedian(inner) / z - 1) < 0.005
+    assert np.nanmax(np.abs(inner / z - 1)) < 0.015
+
+
+def test_pooled_cue_of_a_textureless_plane_is_still_void(rng):
+    raw, cam = plane_raw(rng, 1.0, contrast=0.0)
+    cue = diffraction_depth(s0_sliding_sum(raw), cam, pool=True)
+    assert cue.coverage < 0.1
+    assert not np.any((np.abs(cue.depth_m - 1.0) > 0.02) & cue.valid)
+
+
+def test_pooling_in_batches_equals_pooling_the_whole_grid(rng, monkeypatch):
+    import em3d_core.depth_cue as dc
+
+    raw, cam = plane_raw(rng, 0.9, shape=(384, 480), contrast=0.1)
+    s0 = s0_sliding_sum(raw)
+    whole = dc.diffraction_depth(s0, cam, pool=True)
+    monkeypatch.setattr(dc, "_CHUNK", 1)              # one row of windows per batch
+    rows = dc.diffraction_depth(s0, cam, pool=True)
+    np.testing.assert_array_equal(whole.angle_rad, rows.angle_rad)
+    np.testing.assert_array_equal(whole.confidence, rows.confidence)
