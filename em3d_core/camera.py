@@ -235,10 +235,10 @@ class Reconstruction:
                                          # simulated planes: >2 % errors in 3.6 % of the windows kept, 62 %
                                          # of those below 0.3)
     min_texture_snr: float = 0.5         # texture/noise variance ratio below which a window is a void
-    cue_pool_spectra: bool = False       # improved: average each window's power spectrum with its 3x3
-                                         # neighbours' before the cepstrum (Bartlett; the paper: each alone).
-                                         # Simulated planes/cylinder/sphere: valid windows 29/81 -> 80/81,
-                                         # per-window error 5.0 -> 2.4 mm (cylinder, 0.6 m)
+    cue_level_pooled: bool = False       # improved: each segment's absolute level from a second cue whose
+                                         # windows' power spectra are pooled with their 3x3 neighbours'
+                                         # (Bartlett; the paper: each window alone). Cylinder at 0.6 m: valid
+                                         # windows 29/81 -> 80/81, per-window error 5.0 -> 2.4 mm
     # --- segmentation / completion (coarse depth-cue grid)
     depth_jump_rel: float = 0.06         # relative depth step between neighbouring windows = an edge
     min_segment_px: int = 400            # segments smaller than this (working-grid pixels) are dropped

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.fft as sfft
 
-__all__ = ["CepstrumPeak", "CepstrumPeaks", "power_cepstrum", "power_spectra", "pool_spectra", "cepstrum_rotation",
+__all__ = ["CepstrumPeak", "CepstrumPeaks", "power_cepstrum", "power_spectra", "pool_neighbours", "cepstrum_rotation",
            "cepstrum_rotation_batch"]
 
 
@@ -83,7 +83,7 @@ def _hann2(h: int, w: int, dtype: type) -> np.ndarray:
 def power_spectra(patches: np.ndarray, *, window: bool = True, workers: int | None = None) -> np.ndarray:
     """``|rFFT(w (x - mean))|^2`` of each patch, (..., h, w // 2 + 1) float32 (``w``: 2-D Hann window).
 
-    The spectra whose logarithm the cepstrum transforms; :func:`pool_spectra` averages neighbouring
+    The spectra whose logarithm the cepstrum transforms; :func:`pool_neighbours` averages neighbouring
     sub-images' spectra before that logarithm.
     """
     x = np.asarray(patches, dtype=np.float32)
@@ -97,18 +97,19 @@ def power_spectra(patches: np.ndarray, *, window: bool = True, workers: int | No
     return p
 
 
-def pool_spectra(power_grid: np.ndarray) -> np.ndarray:
+def pool_neighbours(power_grid: np.ndarray) -> np.ndarray:
     """Average the power spectra of neighbouring sub-images (Bartlett's method), binomial 3 x 3 weights.
 
     Parameters
     ----------
-    power_grid : (gv, gu, h, k) array
-        Power spectra (:func:`power_spectra`) of a regular grid of overlapping sub-images.
+    power_grid : (gv, gu, ...) array
+        Power spectra (:func:`power_spectra`, (gv, gu, h, k)) of a regular grid of overlapping
+        sub-images, or any per-window quantity to be pooled alike (e.g. (gv, gu) shares of a mask).
 
     Returns
     -------
-    (gv, gu, h, k) float32: at each cell ``sum w_ab P[i + a, j + b]`` with ``w = (1 2 1)^T (1 2 1) / 16``
-    (edges repeat the border cell).
+    float32 array of the same shape: at each cell ``sum w_ab P[i + a, j + b]`` with
+    ``w = (1 2 1)^T (1 2 1) / 16`` (edges repeat the border cell).
 
     Notes
     -----
@@ -279,7 +280,7 @@ def cepstrum_rotation_batch(patches: np.ndarray, *, sep_min_px: float, sep_max_p
     workers : int, optional
         Threads for the FFTs.
     power : (N, h, w // 2 + 1) array, optional
-        Power spectra to use instead of those of ``patches`` (e.g. :func:`pool_spectra` of theirs);
+        Power spectra to use instead of those of ``patches`` (e.g. :func:`pool_neighbours` of theirs);
         ``patches`` then only flags constant patches.
 
     Returns

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from em3d_core.camera import Calibration, Camera, Reconstruction, depth_from_angle
-from em3d_core.cepstrum import cepstrum_rotation_batch, pool_spectra, power_spectra
+from em3d_core.cepstrum import cepstrum_rotation_batch, pool_neighbours, power_spectra
 
 __all__ = ["DepthCue", "s0_sliding_sum", "window_starts", "texture_snr", "texture_snr_grid", "diffraction_depth"]
 
@@ -45,7 +45,7 @@ class DepthCue:
     window_px, stride_px : sub-image size and step (pixels).
     threshold : the confidence threshold applied.
     pooled : whether each window's power spectrum was averaged with its neighbours' before the
-        cepstrum (:func:`em3d_core.cepstrum.pool_spectra`).
+        cepstrum (:func:`em3d_core.cepstrum.pool_neighbours`).
     """
 
     depth_m: np.ndarray
@@ -65,12 +65,6 @@ class DepthCue:
     def valid(self) -> np.ndarray:
         """(gv, gu) bool: windows with a depth."""
         return np.isfinite(self.depth_m)
-
-    @property
-    def footprint_px(self) -> int:
-        """Side (frame pixels) of the square whose texture a window's estimate rests on: the window,
-        and with pooling its neighbours' up to one stride beyond on each side."""
-        return int(self.window_px + (2 * self.stride_px if self.pooled else 0))
 
     @property
     def coverage(self) -> float:
@@ -216,7 +210,7 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
         FFT threads.
     pool : bool
         Average each window's power spectrum with its 3 x 3 neighbours' (binomial weights,
-        :func:`em3d_core.cepstrum.pool_spectra`) before the cepstrum: the improved method's cue. The
+        :func:`em3d_core.cepstrum.pool_neighbours`) before the cepstrum: the improved method's cue. The
         paper takes every sub-image alone (``False``).
 
     Returns
@@ -256,7 +250,7 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
             if pool:
                 h0, h1 = max(0, r0 - 1), min(gv, r1 + 1)
                 grid = power_spectra(view[vv[h0 * gu:h1 * gu], uu[h0 * gu:h1 * gu]], workers=workers)
-                grid = pool_spectra(grid.reshape(h1 - h0, gu, *grid.shape[1:]))
+                grid = pool_neighbours(grid.reshape(h1 - h0, gu, *grid.shape[1:]))
                 power = grid[r0 - h0:r1 - h0].reshape(b - a, *grid.shape[2:])
             pk = cepstrum_rotation_batch(patches, sep_min_px=r_min, sep_max_px=r_max,
                                          smooth_sigma_px=cfg.cepstrum_smooth_px, workers=workers, power=power)

@@ -381,9 +381,13 @@ def _nearest_cells(cells: np.ndarray, rv: np.ndarray, ru: np.ndarray) -> np.ndar
 
 
 def _inside_cells(seg: np.ndarray, cue: DepthCue, binning: int) -> np.ndarray:
-    """(gv, gu) bool: cue windows whose whole footprint (:attr:`DepthCue.footprint_px`, the pooled
-    neighbours' included) lies on ``seg``, but for 10 %."""
-    return _cell_fractions(seg, cue, binning, cue.footprint_px / cue.window_px) > 0.9
+    """(gv, gu) bool: cue windows lying on ``seg`` but for 10 %; for a pooled cue, the share is pooled
+    with the spectra's weights (a window near a limb must not borrow the background's spectrum)."""
+    frac = _cell_fractions(seg, cue, binning, 1.0)
+    if cue.pooled:
+        from em3d_core.cepstrum import pool_neighbours
+        frac = pool_neighbours(frac)
+    return frac > 0.9
 
 
 def _cell_fractions(mask: np.ndarray, cue: DepthCue, binning: int, frac: float) -> np.ndarray:
@@ -574,9 +578,12 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     lap("polarimetry")
 
     # 2 ---------------------------------------------------------------- diffraction depth cue
-    cue = diffraction_depth(s0_sliding_sum(raw, dark=dark_level(raw, camera)), camera,
-                            counts_8bit=raw.dtype == np.uint8 and camera.sensor.bit_depth > 8,
-                            pool=improved and cfg.cue_pool_spectra)
+    s0_sum = s0_sliding_sum(raw, dark=dark_level(raw, camera))
+    eight_bit = raw.dtype == np.uint8 and camera.sensor.bit_depth > 8
+    cue = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit)
+    # improved: a second cue from pooled spectra (fewer voids, less noise) sets each segment's level
+    cue_level = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit, pool=True) \
+        if improved and cfg.cue_level_pooled else None
     rv, ru = _cell_coords(cue, shape, b)
     lap("depth_cue")
 
@@ -718,6 +725,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     if improved and solvable.any():
         lam = np.full(shape, cfg.prior_weight)
         depth = _integrate_improved(normals, completed, labels, solvable, camera, b, cfg, lam)
+        if cue_level is not None:
+            depth = _relevel(depth, labels, cue_level, b, cfg)
     elif solvable.any():
         depth = integrate_paper(normals, completed, labels, solvable, camera, b)
     lap("integration")
@@ -1064,6 +1073,31 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     rise = [best[3](min(max(n_s + dn, cfg.ns_min + 1e-6), cfg.ns_max)) for dn in (-0.05, 0.05)]
     determined = bool(np.isfinite(c0) and c0 > 0 and target.size * (min(rise) - c0) / c0 >= cfg.ns_min_chi2)
     return n_s, best[1], best[2], margin, determined
+
+
+def _relevel(depth: np.ndarray, labels: np.ndarray, cue: DepthCue, b: int, cfg: Reconstruction) -> np.ndarray:
+    """Each segment's absolute level from a (pooled) cue: its depth scaled so that the median log ratio
+    of the cue windows lying on it (:func:`_prior_windows`) to the surface at their centres is zero.
+
+    The shape (relative depth) stays that of the integration; only Eq. S23's absolute level moves.
+    Segments with fewer than three such windows keep their level.
+    """
+    out = depth.copy()
+    h, w = labels.shape
+    off = (b - 1) / 2
+    for k in range(1, int(labels.max()) + 1):
+        seg = (labels == k) & np.isfinite(depth)
+        if not seg.any():
+            continue
+        gi, gj, zc = _prior_windows(seg, cue, b, cfg)
+        iv = np.clip(np.rint((cue.centres_v[gi] - off) / b).astype(int), 0, h - 1)
+        iu = np.clip(np.rint((cue.centres_u[gj] - off) / b).astype(int), 0, w - 1)
+        on = seg[iv, iu]
+        if on.sum() < 3:
+            continue
+        shift = float(np.median(np.log(zc[on]) - np.log(depth[iv[on], iu[on]])))
+        out[seg] = depth[seg] * np.exp(shift)
+    return out
 
 
 def _grazing_weights(cos_theta: np.ndarray) -> np.ndarray:

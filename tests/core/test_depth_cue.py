@@ -65,16 +65,16 @@ def test_window_grid_texture_snr_matches_the_per_patch_statistic(rng, win, strid
     np.testing.assert_allclose(got, ref, rtol=1e-9)
 
 
-def test_pool_spectra_is_a_binomial_average_over_the_grid():
-    from em3d_core.cepstrum import pool_spectra
+def test_pool_neighbours_is_a_binomial_average_over_the_grid():
+    from em3d_core.cepstrum import pool_neighbours
 
     p = np.zeros((5, 6, 4, 3), np.float32)
     p[2, 3] = 16.0                                   # one cell's spectrum
-    out = pool_spectra(p)
+    out = pool_neighbours(p)
     np.testing.assert_allclose(out[1:4, 2:5, 0, 0], np.outer([1, 2, 1], [1, 2, 1]), rtol=1e-6)
     assert out.sum() == pytest.approx(p.sum())       # weights sum to one (no border involved)
     flat = np.full((3, 3, 4, 3), 2.5, np.float32)     # equal spectra stay what they are, borders included
-    np.testing.assert_allclose(pool_spectra(flat), flat)
+    np.testing.assert_allclose(pool_neighbours(flat), flat)
 
 
 @pytest.mark.parametrize("z", [0.6, 1.4])
@@ -86,7 +86,7 @@ def test_pooled_cue_keeps_more_windows_of_a_faint_texture(rng, z):
     alone = diffraction_depth(s0, cam)
     pooled = diffraction_depth(s0, cam, pool=True)
     inner = pooled.depth_m[2:-2, 2:-2]               # pooled estimates clear of the convolution border
-    assert pooled.pooled and not alone.pooled and pooled.footprint_px == 96 + 2 * 48
+    assert pooled.pooled and not alone.pooled
     assert np.isfinite(inner).mean() > 0.95 and np.isfinite(alone.depth_m[2:-2, 2:-2]).mean() < 0.8
     assert abs(np.nanmedian(inner) / z - 1) < 0.005
     assert np.nanmax(np.abs(inner / z - 1)) < 0.015
