@@ -72,19 +72,23 @@ def reject_outliers(values: np.ndarray, region: np.ndarray, *, rel: float = 0.03
     return np.where(bad, np.nan, z)
 
 
-def reject_far_from_median(values: np.ndarray, *, rel_floor: float, k: float = 4.0) -> np.ndarray:
-    """Drop values farther than ``k`` robust deviations from the median of all finite values.
+def reject_far_from_median(values: np.ndarray, *, rel_floor: float, k: float = 4.0, rel_agree: float = 0.03,
+                           min_support: int = 2) -> np.ndarray:
+    """Drop cells far from the median of all finite cells that no neighbour supports.
 
-    The robust deviation is ``max(1.4826 MAD, rel_floor * median)``: an object's relief is small
-    against its distance, so a cepstrum window far from the object's consensus is a wrong peak
-    even when it has no valid neighbour for :func:`reject_outliers` to compare with. Needs at least
-    three finite values (else returns ``values`` unchanged).
+    "Far": more than ``k`` robust deviations, ``max(1.4826 MAD, rel_floor * median)``, from the median.
+    "Supported": at least ``min_support`` finite 8-neighbours within ``rel_agree`` (relative) of the
+    cell. An object's relief is small against its distance, so an unsupported far window is a wrong
+    cepstrum peak even when it has no valid neighbour for :func:`reject_outliers` to compare with; a
+    cluster of windows that agree with one another is a surface (another object the segmentation
+    left in, or a real step) and stays. Needs at least three finite cells (else nothing is dropped).
 
     Parameters
     ----------
-    values : array of depths (metres; NaN = void).
+    values : (gv, gu) array of depths on the cue grid (metres; NaN = void).
     rel_floor : float, the smallest deviation, relative to the median (e.g. the cue's per-window noise).
     k : float, the rejection threshold in robust deviations.
+    rel_agree, min_support : what makes a neighbour agree, and how many must.
     """
     z = np.asarray(values, dtype=float)
     fin = np.isfinite(z)
@@ -92,8 +96,19 @@ def reject_far_from_median(values: np.ndarray, *, rel_floor: float, k: float = 4
         return z
     med = float(np.median(z[fin]))
     mad = 1.4826 * float(np.median(np.abs(z[fin] - med)))
-    tol = k * max(mad, rel_floor * abs(med))
-    return np.where(fin & (np.abs(z - med) <= tol), z, np.nan)
+    far = fin & (np.abs(z - med) > k * max(mad, rel_floor * abs(med)))
+    if not far.any():
+        return z
+    h, w = z.shape
+    pad = np.pad(z, 1, mode="constant", constant_values=np.nan)
+    support = np.zeros(z.shape, int)
+    with np.errstate(invalid="ignore"):
+        for dv in (0, 1, 2):
+            for du in (0, 1, 2):
+                if dv == du == 1:
+                    continue
+                support += np.abs(pad[dv:dv + h, du:du + w] - z) <= rel_agree * np.abs(z)
+    return np.where(far & (support < min_support), np.nan, z)
 
 
 def complete_depth(values: np.ndarray, region: np.ndarray, *, sigma: float = 1.0) -> np.ndarray:

@@ -37,6 +37,10 @@ def test_far_from_median_drops_an_isolated_wrong_window_and_keeps_relief():
     assert np.isnan(out[0, 1]) and np.isnan(out[2, 2])
     keep = np.isfinite(z) & (z < 1.0)
     np.testing.assert_array_equal(out[keep], z[keep])
+    # a cluster of windows that agree with one another (another surface) is not an outlier
+    z2 = np.full((5, 5), 0.90)
+    z2[:2, :2] = 1.20
+    np.testing.assert_array_equal(reject_far_from_median(z2, rel_floor=0.005), z2)
     # fewer than three values: nothing to vote with, nothing dropped
-    two = np.array([0.8, 1.2, np.nan])
+    two = np.array([[0.8, 1.2, np.nan]])
     np.testing.assert_array_equal(reject_far_from_median(two, rel_floor=0.005), two)
