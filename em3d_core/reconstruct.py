@@ -218,6 +218,36 @@ def _seg_block_mean(seg: np.ndarray, d: int, fill: float, make=None) -> np.ndarr
     return out
 
 
+def _seg_means(seg: np.ndarray, d: int, make) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+    """Share of each ``d`` x ``d`` block in ``seg`` and the means over the block's ``seg`` pixels of the
+    maps ``make(box)`` returns (NaN where none): ``_seg_block_mean(seg, d, 0.0)`` and
+    ``_seg_block_mean(seg, d, nan, lambda bx: where(seg[bx], m[bx], nan))`` for each map ``m``
+    (the same sums), with one count pass and only on the blocks that meet ``seg``.
+    """
+    from em3d_core.continuity import _block_sum
+
+    h, w = seg.shape
+    hs, ws = h // d, w // d
+    rows = np.flatnonzero(seg.any(axis=1)[:hs * d])
+    cols = np.flatnonzero(seg.any(axis=0)[:ws * d])
+    share = np.zeros((hs, ws))
+    if rows.size == 0 or cols.size == 0:
+        return share, tuple(np.full((hs, ws), np.nan) for _ in make((slice(0, 0), slice(0, 0))))
+    r0, r1 = rows[0] // d, rows[-1] // d + 1
+    c0, c1 = cols[0] // d, cols[-1] // d + 1
+    box = (slice(r0 * d, r1 * d), slice(c0 * d, c1 * d))
+    sb = seg[box]
+    cnt = _block_sum(sb.view(np.uint8), d)
+    share[r0:r1, c0:c1] = cnt / (d * d)
+    means = []
+    for m in make(box):
+        out = np.full((hs, ws), np.nan)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[r0:r1, c0:c1] = np.where(cnt > 0, _block_sum(np.where(sb, m, 0.0), d) / np.maximum(cnt, 1), np.nan)
+        means.append(out)
+    return share, tuple(means)
+
+
 def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray) -> np.ndarray:
     """``sfp.normals_from_angles(theta, phi, view_dirs=rays)``, component by component on contiguous
     planes (no (h, w, 3) temporaries but the output), the sines and cosines in float32
@@ -332,23 +362,24 @@ def _lerp_axis(a: np.ndarray, c: np.ndarray, axis: int) -> np.ndarray:
         return np.repeat(a, c.size, axis=axis)
     c = np.clip(np.asarray(c, dtype=np.float64), 0, n - 1)
     i0 = np.minimum(c.astype(np.intp), n - 2)              # c >= 0: truncation is floor
-    f = c - i0
+    f = (c - i0).astype(a.dtype)
     a0, a1 = np.take(a, i0, axis=axis), np.take(a, i0 + 1, axis=axis)
     f = f[:, None] if axis == 0 else f
     return a0 + f * (a1 - a0)
 
 
-def _bilinear_grid(a: np.ndarray, rv: np.ndarray, ru: np.ndarray) -> np.ndarray:
+def _bilinear_grid(a: np.ndarray, rv: np.ndarray, ru: np.ndarray, *, dtype=np.float64) -> np.ndarray:
     """``a`` (gv, gu) bilinearly at every (rv[i], ru[j]): (rv.size, ru.size), edge values beyond.
 
     The same values as ``ndimage.map_coordinates(a, meshgrid(rv, ru), order=1, mode="nearest")``
     (to rounding), separably: along the columns on the coarse rows, then along the rows -- a few
-    passes over the output instead of a general per-point interpolation.
+    passes over the output instead of a general per-point interpolation. ``dtype``: of the arithmetic
+    and the result (float32 where only signs of the result are used).
     """
-    a = np.asarray(a, dtype=np.float64)
+    a = np.asarray(a, dtype=dtype)
     rv, ru = np.asarray(rv, dtype=np.float64), np.asarray(ru, dtype=np.float64)
     if rv.size == 0 or ru.size == 0:
-        return np.zeros((rv.size, ru.size))
+        return np.zeros((rv.size, ru.size), dtype=dtype)
     # only the coarse rows the output reaches
     lo = int(np.clip(np.floor(rv.min()), 0, a.shape[0] - 1))
     hi = int(np.clip(np.ceil(rv.max()), 0, a.shape[0] - 1)) + 1
@@ -939,19 +970,34 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
         _, (iy, ix) = ndimage.distance_transform_edt(~seg_s, return_indices=True)
         rows, cols = np.flatnonzero(seg.any(axis=1)), np.flatnonzero(seg.any(axis=0))
         box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-        gx = _bilinear_grid(rx[iy, ix], (np.arange(h)[box[0]] - (d - 1) / 2) / d, (np.arange(w)[box[1]] - (d - 1) / 2) / d)
-        gy = _bilinear_grid(ry[iy, ix], (np.arange(h)[box[0]] - (d - 1) / 2) / d, (np.arange(w)[box[1]] - (d - 1) / 2) / d)
+        # (float32: only the sign of the dot product below is used)
+        rv_b = (np.arange(h)[box[0]] - (d - 1) / 2) / d
+        ru_b = (np.arange(w)[box[1]] - (d - 1) / 2) / d
+        gx = _bilinear_grid(rx[iy, ix], rv_b, ru_b, dtype=np.float32)
+        gy = _bilinear_grid(ry[iy, ix], rv_b, ru_b, dtype=np.float32)
         # azimuth_candidates(aolp [+ pi/2], family="diffuse") without its (2, N) stack (the same values:
         # mod(a, 2 pi) for a in [0, 4 pi) is a or a - 2 pi, both exact)
         a_pi = (aolp[box] + (np.pi / 2 if fam == "specular" else 0.0)) + np.pi
-        two_pi = 2 * np.pi
-        cand0 = np.where(a_pi >= two_pi, a_pi - two_pi, a_pi) - np.pi
+        cand0 = _wrap_shifted(a_pi)
         a_pi += np.pi
-        cand1 = np.where(a_pi >= two_pi, a_pi - two_pi, a_pi) - np.pi
+        cand1 = _wrap_shifted(a_pi)
         c0, s0 = _cos_sin32(cand0)
-        pos = c0 * gx + s0 * gy >= 0
-        np.copyto(phi[box], np.where(pos, cand0, cand1), where=seg[box])
+        c0 *= gx
+        s0 *= gy
+        c0 += s0
+        np.copyto(cand0, cand1, where=c0 < 0)
+        np.copyto(phi[box], cand0, where=seg[box])
         out[k] = res.misfit
+    return out
+
+
+def _wrap_shifted(a: np.ndarray) -> np.ndarray:
+    """``np.mod(a, 2 pi) - pi`` for ``a`` in [0, 4 pi) (the same bits: the mod is ``a`` or the exact
+    ``a - 2 pi``), without numpy's slow float mod."""
+    two_pi = 2 * np.pi
+    out = a.copy()
+    np.subtract(a, two_pi, out=out, where=a >= two_pi)
+    out -= np.pi
     return out
 
 
@@ -1001,10 +1047,8 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
         return nan
     h, w = labels.shape
     d = max(int(cfg.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / 10000.0))))
-    seg_s = _seg_block_mean(seg, d, 0.0) > 0.99
-    dolp_s = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], dolp[bx], np.nan))
-    cx = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], _cos_sin32(phi[bx])[0], np.nan))
-    cy = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], _cos_sin32(phi[bx])[1], np.nan))
+    seg_s, (dolp_s, cx, cy) = _seg_means(seg, d, lambda bx: (dolp[bx],) + _cos_sin32(phi[bx]))
+    seg_s = seg_s > 0.99
     phi_s = np.arctan2(cy, cx)
     seg_s &= np.isfinite(dolp_s) & np.isfinite(phi_s)
     if seg_s.sum() < 16:
