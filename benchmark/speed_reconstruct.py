@@ -12,7 +12,12 @@ the improved method (best and median; target <= 1.0 s for the whole frame on the
 machines), the paper method once, and the process's peak resident memory (target <= 4 GiB). The
 machine is shared: the load average is printed beside the timings.
 
-Usage: python -m benchmark.speed_reconstruct [--repeat N] [--skip-paper]
+The process keeps its freed memory for reuse (:func:`em3d_core.runtime.retain_freed_memory`, as
+``em3d reconstruct`` does): without it every full-grid temporary starts on fresh pages, whose first
+touch costs ~10 us per 4 KiB page in the project's virtual machines. ``--system-malloc`` measures
+without it.
+
+Usage: python -m benchmark.speed_reconstruct [--repeat N] [--skip-paper] [--system-malloc]
 """
 from __future__ import annotations
 
@@ -101,7 +106,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--skip-paper", action="store_true")
+    ap.add_argument("--system-malloc", action="store_true",
+                    help="leave glibc's defaults (freed full-grid blocks go back to the system)")
     args = ap.parse_args(argv)
+    if not args.system_malloc:
+        from em3d_core.runtime import retain_freed_memory
+        print(f"freed memory kept for reuse: {retain_freed_memory()}")
 
     t0 = time.perf_counter()
     cam, raw, z = synthetic_frame()

@@ -10,6 +10,7 @@ from em3d_core.camera import load_camera
 from em3d_core.errors import InputError
 from em3d_core.io import prepare_out_dir, read_raw
 from em3d_core.reconstruct import OUTPUT_FILES, check_frame, reconstruct as run_reconstruct, save_result
+from em3d_core.runtime import retain_freed_memory
 
 
 def _read_mask(path: Path) -> np.ndarray:
@@ -55,6 +56,7 @@ def reconstruct(raw: Path, camera_path: Path, out_dir: Path, mask_path: Path | N
     cam = load_camera(camera_path)
     frame = read_raw(raw)
     check_frame(frame, cam, path=str(raw))              # before anything is created on disk
+    retain_freed_memory()                                 # full-grid temporaries reuse mapped pages
     mask = _read_mask(mask_path) if mask_path is not None else None
     prepare_out_dir(out_dir, list(OUTPUT_FILES), force=force)
     result = run_reconstruct(frame, cam, mask=mask, method=method, progress=progress)

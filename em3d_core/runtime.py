@@ -1,0 +1,48 @@
+"""Process-level settings for reconstructing full frames (the ``em3d reconstruct`` command, the speed
+benchmark); the numerics never depend on them.
+
+Why. A full frame's reconstruction allocates and frees many full-grid temporaries (1.25 Mpx float64:
+10 MB each). glibc serves blocks of that size by ``mmap`` and returns them to the system when they
+are freed (or trims its heap top), so every temporary starts on fresh pages: one page fault per
+4 KiB on first touch. In the project's virtual machines (free-page reporting to the host) a fault
+costs ~10 us, i.e. ~25 ms for each fresh 10 MB array -- about 0.2 s of a frame's reconstruction
+went to page faults. Keeping freed memory in the process's heap lets later temporaries reuse pages
+that are already mapped.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+
+__all__ = ["retain_freed_memory"]
+
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+
+
+def retain_freed_memory(*, mmap_threshold_bytes: int = 32 << 20, trim_threshold_bytes: int = 1 << 30,
+                        top_pad_bytes: int = 64 << 20) -> bool:
+    """Ask glibc's allocator to keep freed memory for reuse (``mallopt``); process-wide.
+
+    Parameters
+    ----------
+    mmap_threshold_bytes : blocks below this come from the heap, not from ``mmap`` (glibc's
+        maximum is 32 MiB on 64-bit systems).
+    trim_threshold_bytes : free memory at the heap top kept before it is returned to the system.
+    top_pad_bytes : extra memory requested each time the heap grows.
+
+    Returns
+    -------
+    bool : whether the settings were applied (False where the C library is not glibc). The resident
+    memory then stays near its peak until the process ends (the peak itself is unchanged).
+    """
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    ok = mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold_bytes)) == 1
+    ok &= mallopt(_M_TRIM_THRESHOLD, int(trim_threshold_bytes)) == 1
+    ok &= mallopt(_M_TOP_PAD, int(top_pad_bytes)) == 1
+    return bool(ok)
