@@ -516,12 +516,17 @@ def _depth_markers(cue: DepthCue, shape: tuple[int, int], b: int, cfg: Reconstru
 
 
 def _edge_strength(dolp: np.ndarray, s0: np.ndarray, signal: np.ndarray) -> np.ndarray:
-    """Edge map for the watershed: gradient magnitudes of DoLP and log S0, each scaled by its median."""
-    out = np.zeros(dolp.shape)
-    for img in (np.nan_to_num(dolp), np.log(np.maximum(s0, 1e-6 * max(float(np.max(s0)), 1e-30)))):
+    """Edge map for the watershed: gradient magnitudes of DoLP and log S0, each scaled by its median.
+
+    float32 (the DoLP and S0 are float32 data; the map only orders the watershed's flooding).
+    """
+    out = np.zeros(dolp.shape, np.float32)
+    top = 1e-6 * max(float(np.max(s0)), 1e-30)
+    for img in (np.nan_to_num(dolp.astype(np.float32)), np.log(np.maximum(s0.astype(np.float32), np.float32(top)))):
         g = ndimage.gaussian_gradient_magnitude(img, 2.0)
         scale = float(np.median(g[signal])) if signal.any() else 1.0
-        out += g / (scale if scale > 0 else 1.0)
+        g /= np.float32(scale if scale > 0 else 1.0)
+        out += g
     return out
 
 
@@ -699,7 +704,14 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     ns = {}
     unresolved: set[int] = set()
     theta = np.full(shape, np.nan)
-    s22 = edge & cue_valid_px & np.isfinite(theta_diff) & np.isfinite(dolp)     # pixels usable by Eq. S22
+    s22_cache: list[np.ndarray] = []
+
+    def s22() -> np.ndarray:
+        """Pixels usable by Eq. S22 (built once, only where Eq. S22 runs)."""
+        if not s22_cache:
+            s22_cache.append(edge & cue_valid_px & np.isfinite(theta_diff) & np.isfinite(dolp))
+        return s22_cache[0]
+
     for k in range(1, n_seg + 1):
         seg = labels == k
         if k not in families:
@@ -714,7 +726,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
                 if not determined:
                     unresolved.add(k)
             else:                        # too few windows on the segment: Eq. S22, weighted
-                sel = seg & s22 & (dolp > cfg.min_dolp)
+                sel = seg & s22() & (dolp > cfg.min_dolp)
                 wts = index_sensitivity(dolp[sel], cfg.initial_ns)
                 nk = fit_surface_index(dolp[sel], theta_diff[sel], weights=wts, ns_min=cfg.ns_min,
                                        ns_max=cfg.ns_max, method="bounded", xatol=1e-4)
@@ -723,7 +735,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             if not np.isfinite(nk) or min(nk - cfg.ns_min, cfg.ns_max - nk) < 0.02:
                 unresolved.add(k)
         else:
-            sel = seg & s22
+            sel = seg & s22()
             nk = fit_surface_index(dolp[sel], theta_diff[sel], ns_min=cfg.ns_min, ns_max=cfg.ns_max,
                                    method="grid")
         if not np.isfinite(nk):
@@ -732,7 +744,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         theta[seg] = zenith_from_dolp_diffuse(np.clip(dolp[seg], 0, 1), cfg.initial_ns if k in unresolved else nk)
     normals = _normals_about_rays(np.nan_to_num(theta), np.nan_to_num(phi), rays)
     have = np.isfinite(theta) & np.isfinite(phi)
-    normals = np.where(have[..., None], normals, np.nan)
+    if not have.all():
+        normals[~have] = np.nan
     lap("surface_index")
 
     # 7, 8 ---------------------------------------------------------- integration + absolute depth
@@ -1160,16 +1173,26 @@ def _integrate_improved(normals, completed, labels, solvable, camera: Camera, b:
     h, w = labels.shape
     hs, ws = h // d, w // d
     if d > 1:
+        from em3d_core.continuity import _block_sum
+
+        # block means over the solvable pixels (block_mean's sums, with one count for all maps)
+        crop = (slice(0, hs * d), slice(0, ws * d))
+        sol = solvable[crop]
+        cnt = _block_sum(sol.view(np.uint8), d)
         lab_s = labels[d // 2::d, d // 2::d][:hs, :ws]
-        ok_s = block_mean(solvable.astype(float), d) > 0.99
-        n_s = np.stack([block_mean(np.where(solvable, normals[..., i], np.nan), d) for i in range(3)], axis=-1)
+        ok_s = cnt / (d * d) > 0.99
+
+        def mean_on_solvable(a: np.ndarray) -> np.ndarray:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                return np.where(cnt > 0, _block_sum(np.where(sol, a, 0.0), d) / np.maximum(cnt, 1), np.nan)
+
+        n_s = np.stack([mean_on_solvable(normals[crop][..., i]) for i in range(3)], axis=-1)
         n_s /= np.linalg.norm(n_s, axis=-1, keepdims=True)
-        prior_s = block_mean(np.log(np.where(solvable, completed, np.nan)), d)
-        # block labels must be pure
-        pure = np.ones((hs, ws), bool)
-        for k in np.unique(lab_s):
-            frac = block_mean((labels == k).astype(float), d)
-            pure &= ~((lab_s == k) & (frac < 0.99))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            prior_s = mean_on_solvable(np.log(np.where(sol, completed[crop], 1.0)))
+        # block labels must be pure: 99 % of the block carries the label of its centre pixel
+        same = labels[crop].reshape(hs, d, ws, d) == lab_s[:, None, :, None]
+        pure = _block_sum(same.reshape(hs * d, ws * d).view(np.uint8), d) / (d * d) >= 0.99
         ok_s &= pure & (lab_s > 0)
     else:
         lab_s, ok_s, n_s = labels, solvable & (labels > 0), normals
