@@ -15,6 +15,8 @@ Coordinates: pixel (row v, col u) of the frame (the camera window), centres in p
 """
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -204,7 +206,8 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
     settings : Reconstruction, optional
         Overrides ``camera.reconstruction``.
     workers : int, optional
-        FFT threads.
+        Threads (each window batch runs on one thread with single-threaded FFTs); default: one
+        per core.
 
     Returns
     -------
@@ -232,12 +235,22 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
         view = np.lib.stride_tricks.sliding_window_view(img, (win, win))
         vv, uu = np.meshgrid(sv, su, indexing="ij")
         vv, uu = vv.ravel(), uu.ravel()
-        for a in range(0, n, _CHUNK):
+        def chunk(a: int) -> None:
             b = min(a + _CHUNK, n)
-            patches = view[vv[a:b], uu[a:b]]
-            pk = cepstrum_rotation_batch(patches, sep_min_px=r_min, sep_max_px=r_max,
-                                         smooth_sigma_px=cfg.cepstrum_smooth_px, workers=workers)
+            pk = cepstrum_rotation_batch(view[vv[a:b], uu[a:b]], sep_min_px=r_min, sep_max_px=r_max,
+                                         smooth_sigma_px=cfg.cepstrum_smooth_px, workers=1)
             ang[a:b], sep[a:b], conf[a:b] = pk.angle_rad, pk.separation_px, pk.confidence
+
+        # chunks on parallel threads, one FFT thread each: numpy and the FFTs release the GIL, so the
+        # whole per-window pipeline runs on every core (not only the transforms)
+        threads = min(os.cpu_count() or 1, -(-n // _CHUNK)) if workers is None or workers < 0 else max(1, workers)
+        starts = range(0, n, _CHUNK)
+        if threads > 1:
+            with ThreadPoolExecutor(threads) as pool:
+                list(pool.map(chunk, starts))
+        else:
+            for a in starts:
+                chunk(a)
     raw_depth = depth_from_angle(ang, cal).reshape(gv, gu) if n else np.zeros((gv, gu))
     conf = conf.reshape(gv, gu)
     if n:
