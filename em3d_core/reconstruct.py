@@ -248,12 +248,23 @@ def _seg_means(seg: np.ndarray, d: int, make) -> tuple[np.ndarray, tuple[np.ndar
     return share, tuple(means)
 
 
-def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray) -> np.ndarray:
-    """``sfp.normals_from_angles(theta, phi, view_dirs=rays)``, component by component on contiguous
-    planes (no (h, w, 3) temporaries but the output), the sines and cosines in float32
-    (:func:`_cos_sin32`): the same normals to ~1e-7.
+def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray, *, strip_rows: int = 64) -> np.ndarray:
+    """``sfp.normals_from_angles(theta, phi, view_dirs=rays)``, NaN angles taken as 0.
+
+    Component by component on contiguous planes, in strips of ``strip_rows`` rows (the temporaries
+    stay in cache and never need fresh pages; only the (h, w, 3) output is full size), the sines
+    and cosines in float32 (:func:`_cos_sin32`): the same normals to ~1e-7.
     """
-    r = [np.ascontiguousarray(rays[..., i]) for i in range(3)]
+    out = np.empty(np.shape(theta) + (3,))
+    for r0 in range(0, out.shape[0], strip_rows):
+        sl = slice(r0, r0 + strip_rows)
+        _normals_strip(np.nan_to_num(theta[sl]), np.nan_to_num(phi[sl]), rays[sl], out[sl])
+    return out
+
+
+def _normals_strip(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray, out: np.ndarray) -> None:
+    """:func:`_normals_about_rays` of one strip, into ``out`` (same arithmetic as sfp.ray_frame)."""
+    r = [rays[..., i] for i in range(3)]
     nrm = np.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])          # np.linalg.norm's sum order
     dx, dy, dz = r[0] / nrm, r[1] / nrm, r[2] / nrm
     if np.any(dz <= -1 + 1e-12):
@@ -268,8 +279,6 @@ def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray) ->
     xyq *= q
     bxy = b * xyq
     axy = a * xyq
-    del xyq
-    out = np.empty(theta.shape + (3,))
     t = dx * dx
     t *= q
     np.subtract(1, t, out=t)
@@ -289,7 +298,6 @@ def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray) ->
     t -= b * dy
     t -= ct * dz
     out[..., 2] = t
-    return out
 
 
 def _cos_sin32(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -396,9 +404,33 @@ def _fill_box(out: np.ndarray, seg: np.ndarray, cells: np.ndarray, rv: np.ndarra
     if rows.size == 0:
         return
     cols = np.flatnonzero(seg.any(axis=0))
-    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-    vals = _bilinear_grid(cells, rv[box[0]], ru[box[1]])
-    np.copyto(out[box], vals, where=seg[box])
+    c0, c1 = cols[0], cols[-1] + 1
+    for r0, r1 in _strips(rows[0], rows[-1] + 1):
+        np.copyto(out[r0:r1, c0:c1], _bilinear_grid(cells, rv[r0:r1], ru[c0:c1]), where=seg[r0:r1, c0:c1])
+
+
+#: rows per strip of the full-grid per-pixel stages: their temporaries (a few MB) stay in cache and
+#: in the allocator's heap (fresh pages cost ~10 us each to touch in these VMs)
+STRIP_ROWS = 64
+
+
+def _strips(r0: int, r1: int, rows: int = STRIP_ROWS):
+    """(start, stop) row ranges of at most ``rows`` rows covering [r0, r1)."""
+    return ((a, min(a + rows, r1)) for a in range(r0, r1, rows))
+
+
+def _zenith_into(theta: np.ndarray, dolp: np.ndarray, n_s: float, mask: np.ndarray | None = None) -> None:
+    """``theta[mask] = zenith_from_dolp_diffuse(clip(dolp, 0, 1), n_s)[mask]`` (all pixels without
+    ``mask``), strip by strip (the same values)."""
+    rows = np.flatnonzero(mask.any(axis=1)) if mask is not None else np.arange(theta.shape[0])
+    if rows.size == 0:
+        return
+    for r0, r1 in _strips(rows[0], rows[-1] + 1):
+        if mask is None:
+            theta[r0:r1] = zenith_from_dolp_diffuse(np.clip(dolp[r0:r1], 0, 1), n_s)
+        else:
+            m = mask[r0:r1]
+            theta[r0:r1][m] = zenith_from_dolp_diffuse(np.clip(dolp[r0:r1][m], 0, 1), n_s)
 
 
 def _nearest_cells(cells: np.ndarray, rv: np.ndarray, ru: np.ndarray) -> np.ndarray:
@@ -600,7 +632,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     level = float(np.percentile(s0[::4, ::4], 99.9))
     signal = (s0 > cfg.dark_fraction * level) & ~sat & np.isfinite(dolp)
     x, y, rays = _grid_rays(camera, shape, b)
-    theta_raw = zenith_from_dolp_diffuse(np.clip(dolp, 0, 1), cfg.initial_ns)
+    theta_raw = np.empty(shape)
+    _zenith_into(theta_raw, dolp, cfg.initial_ns)
     lap("polarimetry")
 
     # 2 ---------------------------------------------------------------- diffraction depth cue
@@ -741,8 +774,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         if not np.isfinite(nk):
             nk = cfg.initial_ns
         ns[k] = cfg.initial_ns if k in unresolved else nk
-        theta[seg] = zenith_from_dolp_diffuse(np.clip(dolp[seg], 0, 1), cfg.initial_ns if k in unresolved else nk)
-    normals = _normals_about_rays(np.nan_to_num(theta), np.nan_to_num(phi), rays)
+        _zenith_into(theta, dolp, cfg.initial_ns if k in unresolved else nk, seg)
+    normals = _normals_about_rays(theta, phi, rays)
     have = np.isfinite(theta) & np.isfinite(phi)
     if not have.all():
         normals[~have] = np.nan
@@ -983,23 +1016,26 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
         _, (iy, ix) = ndimage.distance_transform_edt(~seg_s, return_indices=True)
         rows, cols = np.flatnonzero(seg.any(axis=1)), np.flatnonzero(seg.any(axis=0))
         box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-        # (float32: only the sign of the dot product below is used)
-        rv_b = (np.arange(h)[box[0]] - (d - 1) / 2) / d
+        # (float32: only the sign of the dot product below is used), strip by strip
+        rx, ry = rx[iy, ix], ry[iy, ix]
         ru_b = (np.arange(w)[box[1]] - (d - 1) / 2) / d
-        gx = _bilinear_grid(rx[iy, ix], rv_b, ru_b, dtype=np.float32)
-        gy = _bilinear_grid(ry[iy, ix], rv_b, ru_b, dtype=np.float32)
-        # azimuth_candidates(aolp [+ pi/2], family="diffuse") without its (2, N) stack (the same values:
-        # mod(a, 2 pi) for a in [0, 4 pi) is a or a - 2 pi, both exact)
-        a_pi = (aolp[box] + (np.pi / 2 if fam == "specular" else 0.0)) + np.pi
-        cand0 = _wrap_shifted(a_pi)
-        a_pi += np.pi
-        cand1 = _wrap_shifted(a_pi)
-        c0, s0 = _cos_sin32(cand0)
-        c0 *= gx
-        s0 *= gy
-        c0 += s0
-        np.copyto(cand0, cand1, where=c0 < 0)
-        np.copyto(phi[box], cand0, where=seg[box])
+        for r0, r1 in _strips(box[0].start, box[0].stop):
+            sb = (slice(r0, r1), box[1])
+            rv_b = (np.arange(r0, r1) - (d - 1) / 2) / d
+            gx = _bilinear_grid(rx, rv_b, ru_b, dtype=np.float32)
+            gy = _bilinear_grid(ry, rv_b, ru_b, dtype=np.float32)
+            # azimuth_candidates(aolp [+ pi/2], family="diffuse") without its (2, N) stack (the same
+            # values: mod(a, 2 pi) for a in [0, 4 pi) is a or a - 2 pi, both exact)
+            a_pi = (aolp[sb] + (np.pi / 2 if fam == "specular" else 0.0)) + np.pi
+            cand0 = _wrap_shifted(a_pi)
+            a_pi += np.pi
+            cand1 = _wrap_shifted(a_pi)
+            c0, s0 = _cos_sin32(cand0)
+            c0 *= gx
+            s0 *= gy
+            c0 += s0
+            np.copyto(cand0, cand1, where=c0 < 0)
+            np.copyto(phi[sb], cand0, where=seg[sb])
         out[k] = res.misfit
     return out
 
@@ -1021,6 +1057,10 @@ def _solve_grid(shape: tuple[int, int], b: int, d: int, camera: Camera) -> tuple
     return x, y, rays, camera.focal_px / (b * d)
 
 
+#: the relief fit's solve grid holds at most ~this many cells per segment
+RELIEF_MAX_CELLS = 10000.0
+#: the improved integration's solve grid holds at most ~this many cells (all segments)
+INTEGRATION_MAX_CELLS = 40000.0
 #: a hypothesis replaces the depth-referenced azimuth choice only if its relief misfit is below this
 #: fraction of the latter's
 RELIEF_DECISIVE = 0.7
@@ -1059,7 +1099,7 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     if good.sum() < 6:
         return nan
     h, w = labels.shape
-    d = max(int(cfg.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / 10000.0))))
+    d = max(int(cfg.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / RELIEF_MAX_CELLS))))
     seg_s, (dolp_s, cx, cy) = _seg_means(seg, d, lambda bx: (dolp[bx],) + _cos_sin32(phi[bx]))
     seg_s = seg_s > 0.99
     phi_s = np.arctan2(cy, cx)
@@ -1169,7 +1209,7 @@ def _integrate_improved(normals, completed, labels, solvable, camera: Camera, b:
     """Weighted least squares of log-depth gradients with the completed depth as prior."""
     from em3d_core.continuity import block_mean
 
-    d = max(1, int(cfg.integration_downsample), int(np.ceil(np.sqrt(solvable.sum() / 40000.0))))
+    d = max(1, int(cfg.integration_downsample), int(np.ceil(np.sqrt(solvable.sum() / INTEGRATION_MAX_CELLS))))
     h, w = labels.shape
     hs, ws = h // d, w // d
     if d > 1:
