@@ -63,13 +63,21 @@ def reject_outliers(values: np.ndarray, region: np.ndarray, *, rel: float = 0.03
     pad = np.pad(z, r, mode="constant", constant_values=np.nan)
     h, w = z.shape
     stack = np.stack([pad[dv:dv + h, du:du + w] for dv in range(size) for du in range(size)])
-    with np.errstate(all="ignore"):
-        import warnings
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(stack, axis=0)
+    med = _nanmedian0(stack)
     bad = np.isfinite(z) & np.isfinite(med) & (np.abs(z - med) > rel * np.abs(med))
     return np.where(bad, np.nan, z)
+
+
+def _nanmedian0(stack: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(stack, axis=0)`` (NaN where a column has no finite value), without its
+    all-NaN warning: ``warnings.catch_warnings`` is not thread-safe, and segments are solved on
+    parallel threads."""
+    cnt = np.isfinite(stack).sum(axis=0)
+    srt = np.sort(stack, axis=0)                       # NaNs last
+    lo = np.take_along_axis(srt, np.maximum(cnt - 1, 0)[None] // 2, axis=0)[0]
+    hi = np.take_along_axis(srt, (cnt // 2)[None], axis=0)[0] if srt.shape[0] else lo
+    with np.errstate(invalid="ignore"):
+        return np.where(cnt > 0, (lo + hi) / 2, np.nan)
 
 
 def complete_depth(values: np.ndarray, region: np.ndarray, *, sigma: float = 1.0) -> np.ndarray:

@@ -50,7 +50,9 @@ centred at frame pixel ``(b i + (b - 1)/2, b j + (b - 1)/2)`` with ``b`` the bin
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -745,13 +747,17 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             s22_cache.append(edge & cue_valid_px & np.isfinite(theta_diff) & np.isfinite(dolp))
         return s22_cache[0]
 
+    # the relief fits of the segments are independent (each reads only its own pixels): in parallel
+    fitted = [k for k in range(1, n_seg + 1) if k in families] if improved else []
+    relief = dict(zip(fitted, _map_segments(
+        lambda k: _relief_index(k, labels, dolp, phi, cue, camera, b, cfg,
+                                hypotheses=HYPOTHESES[:1] if k in joint else HYPOTHESES), fitted)))
     for k in range(1, n_seg + 1):
         seg = labels == k
         if k not in families:
             continue
         if improved:
-            nk, shift, fam, margin, determined = _relief_index(
-                k, labels, dolp, phi, cue, camera, b, cfg, hypotheses=HYPOTHESES[:1] if k in joint else HYPOTHESES)
+            nk, shift, fam, margin, determined = relief[k]
             if np.isfinite(nk):
                 if k not in joint:       # (the joint solve already fixed the azimuth and family)
                     phi[seg] = wrap_angle(phi[seg] + shift)
@@ -946,25 +952,23 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
     h, w = labels.shape
     out: dict[int, float] = {}
     pol_cache: dict[int, tuple] = {}
-    dcos, dsin = pol_vec if pol_vec is not None else (None, None)
+    dcos, dsin = pol_vec if pol_vec is not None else _dolp_vector(dolp, aolp)
 
     def polarization(d: int):
         """DoLP, AoLP and the solve grid's coordinates at ``d`` (the same for every segment: once per d)."""
-        nonlocal dsin, dcos
         if d not in pol_cache:
-            if dsin is None:
-                dcos, dsin = _dolp_vector(dolp, aolp)
             pol_cache[d] = (block_mean(dolp, d), 0.5 * np.arctan2(block_mean(dsin, d), block_mean(dcos, d)),
                             _solve_grid(labels.shape, b, d, camera))
         return pol_cache[d]
 
-    for k in range(1, int(labels.max()) + 1):
+    def one(k: int) -> None:
+        """The joint solve of segment k (writes phi on its pixels, families[k], out[k])."""
         if k not in families:
-            continue
+            return
         seg = (labels == k) & np.isfinite(dolp) & np.isfinite(aolp)
         gi, gj, zc = _prior_windows(seg, cue, b, cfg)
         if zc.size < cfg.min_joint_windows:
-            continue
+            return
         def grid(d: int):
             seg_s = _seg_block_mean(seg, d, 0.0) > 0.99
             # polarization of every pixel (the occluding-contour condition looks across the segment's edge)
@@ -988,7 +992,7 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
         d_f = max(d, int(np.ceil(np.sqrt(seg.sum() / cfg.joint_family_unknowns))))
         seg_s, dolp_s, aolp_s, noise, opts = grid(d_f)
         if seg_s.sum() < 16:
-            continue
+            return
         cost = {}
         for fam in ("diffuse", "specular"):
             r = solve_signed_depth(seg_s, dolp_s, aolp_s + (np.pi / 2 if fam == "specular" else 0.0), **opts)
@@ -1037,7 +1041,23 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
             np.copyto(cand0, cand1, where=c0 < 0)
             np.copyto(phi[sb], cand0, where=seg[sb])
         out[k] = res.misfit
+
+    # segments are independent (each writes only its own pixels): one thread per core
+    _map_segments(one, [k for k in range(1, int(labels.max()) + 1) if k in families])
     return out
+
+
+def _map_segments(fn, labels_: list[int]) -> list:
+    """``[fn(k) for k in labels_]``, on one thread per core when there are several segments.
+
+    The per-segment solves spend their time in numpy, scipy.ndimage and SuperLU, which release the
+    GIL; each segment writes only its own pixels, so the results are those of the serial loop.
+    """
+    threads = min(os.cpu_count() or 1, len(labels_))
+    if threads <= 1:
+        return [fn(k) for k in labels_]
+    with ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(fn, labels_))
 
 
 def _wrap_shifted(a: np.ndarray) -> np.ndarray:

@@ -25,3 +25,17 @@ def test_reject_outliers_drops_isolated_wrong_depths():
     z[3, 3] = 1.5
     out = reject_outliers(z, np.ones((7, 7), bool))
     assert np.isnan(out[3, 3]) and np.isfinite(out).sum() == 48
+
+
+def test_nanmedian_without_warnings_equals_numpy(rng):
+    import warnings
+
+    from em3d_core.completion import _nanmedian0
+
+    a = rng.random((9, 6, 7))
+    a[rng.random(a.shape) < 0.6] = np.nan
+    a[:, 0, 0] = np.nan                                   # an all-NaN column
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ref = np.nanmedian(a, axis=0)
+    np.testing.assert_array_equal(_nanmedian0(a), ref)
