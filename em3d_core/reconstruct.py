@@ -343,7 +343,7 @@ def _polarization(raw: np.ndarray, camera: Camera, method: str, cfg: Reconstruct
     s = st.correct_extinction(st.stokes_from_intensities(planes), transmission=sensor.polarizer_transmission,
                               extinction_ratio=sensor.extinction_ratio)
     if cfg.stokes_sigma_px > 0:
-        s = np.stack([ndimage.gaussian_filter(c, cfg.stokes_sigma_px) for c in s])
+        s = np.stack(_map_parallel(lambda c: ndimage.gaussian_filter(c, cfg.stokes_sigma_px), list(s)))
     dolp = st.dolp(s).astype(np.float64)
     aolp = st.aolp(s).astype(np.float64)
     return s[0].astype(np.float64), dolp, aolp, 2, sat
@@ -554,13 +554,21 @@ def _edge_strength(dolp: np.ndarray, s0: np.ndarray, signal: np.ndarray) -> np.n
 
     float32 (the DoLP and S0 are float32 data; the map only orders the watershed's flooding).
     """
-    out = np.zeros(dolp.shape, np.float32)
     top = 1e-6 * max(float(np.max(s0)), 1e-30)
-    for img in (np.nan_to_num(dolp.astype(np.float32)), np.log(np.maximum(s0.astype(np.float32), np.float32(top)))):
+
+    def scaled(img: np.ndarray) -> np.ndarray:
         g = ndimage.gaussian_gradient_magnitude(img, 2.0)
         scale = float(np.median(g[signal])) if signal.any() else 1.0
         g /= np.float32(scale if scale > 0 else 1.0)
-        out += g
+        return g
+
+    # the two maps on parallel threads (scipy.ndimage and numpy release the GIL)
+    g_dolp, g_s0 = _map_parallel(scaled, [lambda: np.nan_to_num(dolp.astype(np.float32)),
+                                          lambda: np.log(np.maximum(s0.astype(np.float32), np.float32(top)))],
+                                 call=True)
+    out = np.zeros(dolp.shape, np.float32)
+    out += g_dolp
+    out += g_s0
     return out
 
 
@@ -749,7 +757,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
 
     # the relief fits of the segments are independent (each reads only its own pixels): in parallel
     fitted = [k for k in range(1, n_seg + 1) if k in families] if improved else []
-    relief = dict(zip(fitted, _map_segments(
+    relief = dict(zip(fitted, _map_parallel(
         lambda k: _relief_index(k, labels, dolp, phi, cue, camera, b, cfg,
                                 hypotheses=HYPOTHESES[:1] if k in joint else HYPOTHESES), fitted)))
     for k in range(1, n_seg + 1):
@@ -1043,21 +1051,24 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
         out[k] = res.misfit
 
     # segments are independent (each writes only its own pixels): one thread per core
-    _map_segments(one, [k for k in range(1, int(labels.max()) + 1) if k in families])
+    _map_parallel(one, [k for k in range(1, int(labels.max()) + 1) if k in families])
     return out
 
 
-def _map_segments(fn, labels_: list[int]) -> list:
-    """``[fn(k) for k in labels_]``, on one thread per core when there are several segments.
+def _map_parallel(fn, items: list, *, call: bool = False) -> list:
+    """``[fn(x) for x in items]`` (``fn(x())`` with ``call``), on one thread per core when there are
+    several items.
 
-    The per-segment solves spend their time in numpy, scipy.ndimage and SuperLU, which release the
-    GIL; each segment writes only its own pixels, so the results are those of the serial loop.
+    For independent pieces of work that spend their time in numpy, scipy.ndimage and SuperLU, which
+    release the GIL: per-segment solves (each writes only its own pixels), separate image filters.
+    The results are those of the serial loop.
     """
-    threads = min(os.cpu_count() or 1, len(labels_))
+    run = (lambda x: fn(x())) if call else fn
+    threads = min(os.cpu_count() or 1, len(items))
     if threads <= 1:
-        return [fn(k) for k in labels_]
+        return [run(x) for x in items]
     with ThreadPoolExecutor(threads) as pool:
-        return list(pool.map(fn, labels_))
+        return list(pool.map(run, items))
 
 
 def _wrap_shifted(a: np.ndarray) -> np.ndarray:
