@@ -115,8 +115,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
 
     t0 = time.perf_counter()
     cam, raw, z = synthetic_frame()
+    from em3d_core.runtime import max_threads
     print(f"frame {raw.shape[1]}x{raw.shape[0]} synthesized in {time.perf_counter() - t0:.1f} s "
-          f"(load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} cores)")
+          f"(load average {os.getloadavg()[0]:.2f}, {os.cpu_count()} cores, reconstruction threads "
+          f"{max_threads()}: EM3D_THREADS)")
     reconstruct(raw, cam, method="improved")          # cold run: caches, page faults
     totals = []
     last = None

@@ -15,7 +15,6 @@ Coordinates: pixel (row v, col u) of the frame (the camera window), centres in p
 """
 from __future__ import annotations
 
-import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -206,8 +205,8 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
     settings : Reconstruction, optional
         Overrides ``camera.reconstruction``.
     workers : int, optional
-        Threads (each window batch runs on one thread with single-threaded FFTs); default: one
-        per core.
+        Threads (each window batch runs on one thread with single-threaded FFTs); default:
+        :func:`em3d_core.runtime.max_threads` (one per core).
 
     Returns
     -------
@@ -243,7 +242,8 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
 
         # chunks on parallel threads, one FFT thread each: numpy and the FFTs release the GIL, so the
         # whole per-window pipeline runs on every core (not only the transforms)
-        threads = min(os.cpu_count() or 1, -(-n // _CHUNK)) if workers is None or workers < 0 else max(1, workers)
+        from em3d_core.runtime import max_threads
+        threads = min(max_threads() if workers is None or workers < 0 else max(1, workers), -(-n // _CHUNK))
         starts = range(0, n, _CHUNK)
         if threads > 1:
             with ThreadPoolExecutor(threads) as pool:

@@ -50,7 +50,6 @@ centred at frame pixel ``(b i + (b - 1)/2, b j + (b - 1)/2)`` with ``b`` the bin
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -258,9 +257,12 @@ def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray, *,
     and cosines in float32 (:func:`_cos_sin32`): the same normals to ~1e-7.
     """
     out = np.empty(np.shape(theta) + (3,))
-    for r0 in range(0, out.shape[0], strip_rows):
+
+    def strip(r0: int) -> None:
         sl = slice(r0, r0 + strip_rows)
         _normals_strip(np.nan_to_num(theta[sl]), np.nan_to_num(phi[sl]), rays[sl], out[sl])
+
+    _map_parallel(strip, list(range(0, out.shape[0], strip_rows)))      # disjoint rows
     return out
 
 
@@ -427,12 +429,16 @@ def _zenith_into(theta: np.ndarray, dolp: np.ndarray, n_s: float, mask: np.ndarr
     rows = np.flatnonzero(mask.any(axis=1)) if mask is not None else np.arange(theta.shape[0])
     if rows.size == 0:
         return
-    for r0, r1 in _strips(rows[0], rows[-1] + 1):
+
+    def strip(r: tuple[int, int]) -> None:
+        r0, r1 = r
         if mask is None:
             theta[r0:r1] = zenith_from_dolp_diffuse(np.clip(dolp[r0:r1], 0, 1), n_s)
         else:
             m = mask[r0:r1]
             theta[r0:r1][m] = zenith_from_dolp_diffuse(np.clip(dolp[r0:r1][m], 0, 1), n_s)
+
+    _map_parallel(strip, list(_strips(rows[0], rows[-1] + 1)))          # disjoint rows
 
 
 def _nearest_cells(cells: np.ndarray, rv: np.ndarray, ru: np.ndarray) -> np.ndarray:
@@ -1063,8 +1069,10 @@ def _map_parallel(fn, items: list, *, call: bool = False) -> list:
     release the GIL: per-segment solves (each writes only its own pixels), separate image filters.
     The results are those of the serial loop.
     """
+    from em3d_core.runtime import max_threads
+
     run = (lambda x: fn(x())) if call else fn
-    threads = min(os.cpu_count() or 1, len(items))
+    threads = min(max_threads(), len(items))
     if threads <= 1:
         return [run(x) for x in items]
     with ThreadPoolExecutor(threads) as pool:
@@ -1289,14 +1297,17 @@ def _integrate_improved(normals, completed, labels, solvable, camera: Camera, b:
         if not good.any():
             return np.full(labels.shape, np.nan)
         out = np.full(labels.shape, np.nan)
-        for k in range(1, int(labels.max()) + 1):
+        rv = (np.arange(h) - (d - 1) / 2) / d
+        ru = (np.arange(w) - (d - 1) / 2) / d
+
+        def fill(k: int) -> None:
             gk = good & (lab_s == k)
             if not gk.any():
-                continue
+                return
             _, (iy, ix) = ndimage.distance_transform_edt(~gk, return_indices=True)
-            rv = (np.arange(h) - (d - 1) / 2) / d
-            ru = (np.arange(w) - (d - 1) / 2) / d
             _fill_box(out, (labels == k) & solvable, logz[iy, ix], rv, ru)
+
+        _map_parallel(fill, list(range(1, int(labels.max()) + 1)))      # each writes its own pixels
         return np.exp(out)
     return np.exp(logz)
 

@@ -13,8 +13,25 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 
-__all__ = ["retain_freed_memory"]
+__all__ = ["retain_freed_memory", "max_threads"]
+
+
+def max_threads() -> int:
+    """Threads the reconstruction may run at once: ``EM3D_THREADS`` if set (>= 1), else one per core.
+
+    The reconstruction fans independent work out to threads (window batches of the depth cue,
+    segments of the joint solve and the relief fit, separate filters, row strips); ``EM3D_THREADS=1``
+    runs all of it serially (the same results).
+    """
+    env = os.environ.get("EM3D_THREADS", "").strip()
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            pass
+    return max(1, os.cpu_count() or 1)
 
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
 
