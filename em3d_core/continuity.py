@@ -67,6 +67,15 @@ def block_mean(img: np.ndarray, factor: int, *, valid: np.ndarray | None = None)
         return np.where(c > 0, s / np.maximum(c, 1), np.nan)
 
 
+def block_share(mask: np.ndarray, factor: int) -> np.ndarray:
+    """``block_mean(mask.astype(float), factor)`` of a boolean mask (the same values), without the
+    float64 copy of the full mask: counts of the uint8 view."""
+    m = np.asarray(mask, bool)
+    f = int(factor)
+    h, w = m.shape[0] // f, m.shape[1] // f
+    return _block_sum(m[:h * f, :w * f].view(np.uint8), f) / (f * f)
+
+
 def _block_sum(a: np.ndarray, f: int) -> np.ndarray:
     """float64 sums over the f x f blocks of ``a`` (shape a multiple of f).
 

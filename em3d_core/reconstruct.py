@@ -61,7 +61,7 @@ from scipy import ndimage
 from em3d_core import stokes as st
 from em3d_core.camera import Camera, Reconstruction
 from em3d_core.completion import complete_depth, reject_outliers
-from em3d_core.continuity import Continuity, dolp_continuity
+from em3d_core.continuity import Continuity, block_share, dolp_continuity
 from em3d_core.depth_cue import DepthCue, diffraction_depth, s0_sliding_sum
 from em3d_core.disambiguation import (choose_family, depth_normals, reference_angles, reference_vector,
                                       resolve_azimuth, wrap_angle)
@@ -215,7 +215,7 @@ def _seg_block_mean(seg: np.ndarray, d: int, fill: float, make=None) -> np.ndarr
     r0, r1 = rows[0] // d, rows[-1] // d + 1
     c0, c1 = cols[0] // d, cols[-1] // d + 1
     box = (slice(r0 * d, r1 * d), slice(c0 * d, c1 * d))
-    out[r0:r1, c0:c1] = block_mean(make(box) if make is not None else seg[box].astype(float), d)
+    out[r0:r1, c0:c1] = block_mean(make(box), d) if make is not None else block_share(seg[box], d)
     return out
 
 
@@ -675,7 +675,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         if signal.size > 300_000:          # a full frame: the watershed on 2x2 blocks, labels repeated back
             from em3d_core.continuity import block_mean
             mk = markers[::2, ::2]
-            lab2 = watershed_segments(mk, block_mean(edges, 2), block_mean(signal.astype(float), 2) > 0.5,
+            lab2 = watershed_segments(mk, block_mean(edges, 2), block_share(signal, 2) > 0.5,
                                       min_px=max(1, cfg.min_segment_px // 4))
             labels = np.where(signal, upsample_nearest(lab2, 2, shape), 0).astype(np.int32)
         else:
@@ -880,9 +880,9 @@ def _disambiguate_improved(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarra
     seg_cs: dict[int, np.ndarray] = {}
     for k in range(1, int(labels.max()) + 1):
         seg = labels == k
-        if not np.any(np.isfinite(completed[seg])):
+        if not np.any(seg & np.isfinite(completed)):
             continue
-        seg_c = block_mean(seg.astype(float), c) > 0.5
+        seg_c = block_share(seg, c) > 0.5
         wfam = np.where(seg_c & (dolp_c > cfg.min_dolp), np.sin(np.nan_to_num(td_c)) ** 2, 0.0)
         families[k] = choose_family(aolp_c, pd_c, wfam)
         seg_cs[k] = seg_c

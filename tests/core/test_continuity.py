@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from em3d_core.continuity import block_mean, dolp_continuity
 from em3d_core.segmentation import depth_clusters, segment, segments_from_mask, watershed_segments
@@ -59,3 +60,17 @@ def test_segment_and_user_mask():
     assert segments_from_mask(m).max() == 2
     m[20:30, 20:35] = 128
     assert segments_from_mask(m).max() == 2
+
+
+@pytest.mark.parametrize("factor", [1, 2, 3, 4, 6, 9])
+def test_block_share_and_block_mean_agree_with_a_plain_reshape(factor):
+    from em3d_core.continuity import block_share
+
+    rng = np.random.default_rng(factor)
+    m = rng.random((103, 97)) > 0.4
+    a = rng.random((103, 97))
+    h, w = 103 // factor, 97 // factor
+    ref_m = m[:h * factor, :w * factor].reshape(h, factor, w, factor).mean(axis=(1, 3))
+    ref_a = a[:h * factor, :w * factor].reshape(h, factor, w, factor).mean(axis=(1, 3))
+    np.testing.assert_allclose(block_share(m, factor), ref_m, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(block_mean(a, factor), ref_a, rtol=1e-14)
