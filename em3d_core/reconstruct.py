@@ -1008,8 +1008,11 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
         if seg_s.sum() < 16:
             return
         cost = {}
-        for fam in ("diffuse", "specular"):
-            r = solve_signed_depth(seg_s, dolp_s, aolp_s + (np.pi / 2 if fam == "specular" else 0.0), **opts)
+        # (the two families are independent solves: in parallel too)
+        fams = ("diffuse", "specular")
+        for fam, r in zip(fams, _map_parallel(
+                lambda f: solve_signed_depth(seg_s, dolp_s, aolp_s + (np.pi / 2 if f == "specular" else 0.0), **opts),
+                list(fams))):
             cost[fam] = r.integrability + r.misfit / cfg.cue_sigma_rel ** 2
         # diffuse (the paper's single model) unless specular fits decisively better
         fam = "specular" if cost["specular"] < RELIEF_DECISIVE * cost["diffuse"] else "diffuse"
