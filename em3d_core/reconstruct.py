@@ -46,6 +46,13 @@ Stages (names as in :attr:`ReconstructionResult.timings_s`):
 Output grid ("working grid"): full resolution for "paper", the superpixel grid (H/2 x W/2) for
 "improved"; :attr:`ReconstructionResult.binning` says which. Pixel (i, j) of the working grid is
 centred at frame pixel ``(b i + (b - 1)/2, b j + (b - 1)/2)`` with ``b`` the binning.
+
+Speed (``python -m benchmark.speed_reconstruct``). Per-pixel full-grid arithmetic runs in row strips
+(:data:`STRIP_ROWS`: temporaries stay in cache and in the allocator's heap; first touches of fresh
+pages are expensive in the project's VMs, see :mod:`em3d_core.runtime`); sines and cosines of
+float32 data (AoLP, DoLP) in float32; independent work (depth-cue window batches, the segments of
+the joint solve and of the relief fit, the joint solve's two families, separate filters, strips) on
+up to :func:`em3d_core.runtime.max_threads` threads, with the results of the serial loop.
 """
 from __future__ import annotations
 
