@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import multiprocessing
+import os
 import platform
 import sys
 import time
@@ -51,6 +52,11 @@ class BenchOptions:
     figures: bool = True
     gates_file: Path = GATES_FILE
     methods: tuple[str, ...] | None = None
+
+
+def _share_threads(threads: int) -> None:
+    """Job-process initializer: bound the reconstruction's threads (``EM3D_THREADS``) unless set."""
+    os.environ.setdefault("EM3D_THREADS", str(threads))
 
 
 def resolve_scene(run: Run):
@@ -213,7 +219,10 @@ def run_suite(suite: Suite, opts: BenchOptions, *, progress: bool = True,
             bar.update()
     else:
         ctx = multiprocessing.get_context("spawn")
-        with cf.ProcessPoolExecutor(max_workers=opts.jobs, mp_context=ctx) as pool:
+        # the cores are shared among the job processes: each reconstruction gets its share of threads
+        threads = max(1, (os.cpu_count() or 1) // opts.jobs)
+        with cf.ProcessPoolExecutor(max_workers=opts.jobs, mp_context=ctx, initializer=_share_threads,
+                                    initargs=(threads,)) as pool:
             futs = {pool.submit(worker, run, opts): run for run in suite.runs}
             for fut in cf.as_completed(futs):
                 rows[futs[fut].name] = fut.result()
