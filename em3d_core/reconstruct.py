@@ -700,7 +700,6 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     # 4 ---------------------------------------------------------------- completion per segment
     completed = np.full(shape, np.nan)
     seg_windows: dict[int, int] = {}
-    cue_valid_px = _nearest_cells(cue.valid, rv, ru)
     for k in range(1, n_seg + 1):
         seg = labels == k
         region_cells = _cell_fractions(seg, cue, b, 0.25) > 0.5          # window centre in the segment
@@ -731,7 +730,6 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     lap("completion")
 
     # 5 ---------------------------------------------------------------- normals of the depth, azimuth
-    edge = ndimage.binary_erosion(labels > 0, iterations=2) if n_seg else np.zeros(shape, bool)
     joint: dict[int, float] = {}
     if improved:
         pol_vec = _dolp_vector(dolp, aolp)
@@ -765,6 +763,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     def s22() -> np.ndarray:
         """Pixels usable by Eq. S22 (built once, only where Eq. S22 runs)."""
         if not s22_cache:
+            edge = ndimage.binary_erosion(labels > 0, iterations=2) if n_seg else np.zeros(shape, bool)
+            cue_valid_px = _nearest_cells(cue.valid, rv, ru)
             s22_cache.append(edge & cue_valid_px & np.isfinite(theta_diff) & np.isfinite(dolp))
         return s22_cache[0]
 
