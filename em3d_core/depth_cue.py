@@ -15,6 +15,7 @@ Coordinates: pixel (row v, col u) of the frame (the camera window), centres in p
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -207,7 +208,8 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
     settings : Reconstruction, optional
         Overrides ``camera.reconstruction``.
     workers : int, optional
-        FFT threads.
+        Threads (each window batch runs on one thread with single-threaded FFTs); default:
+        :func:`em3d_core.runtime.max_threads` (one per core).
     pool : bool
         Average each window's power spectrum with its 3 x 3 neighbours' (binomial weights,
         :func:`em3d_core.cepstrum.pool_neighbours`) before the cepstrum: the improved method's cue. The
@@ -242,19 +244,31 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
         # batches of whole window rows (pooling needs the rows above and below: one halo row each side,
         # so that every batch pools exactly as the whole grid would)
         rows = max(1, _CHUNK // gu)
-        for r0 in range(0, gv, rows):
+
+        def chunk(r0: int) -> None:
             r1 = min(gv, r0 + rows)
             a, b = r0 * gu, r1 * gu
-            patches = view[vv[a:b], uu[a:b]]
             power = None
             if pool:
                 h0, h1 = max(0, r0 - 1), min(gv, r1 + 1)
-                grid = power_spectra(view[vv[h0 * gu:h1 * gu], uu[h0 * gu:h1 * gu]], workers=workers)
+                grid = power_spectra(view[vv[h0 * gu:h1 * gu], uu[h0 * gu:h1 * gu]], workers=1)
                 grid = pool_neighbours(grid.reshape(h1 - h0, gu, *grid.shape[1:]))
                 power = grid[r0 - h0:r1 - h0].reshape(b - a, *grid.shape[2:])
-            pk = cepstrum_rotation_batch(patches, sep_min_px=r_min, sep_max_px=r_max,
-                                         smooth_sigma_px=cfg.cepstrum_smooth_px, workers=workers, power=power)
+            pk = cepstrum_rotation_batch(view[vv[a:b], uu[a:b]], sep_min_px=r_min, sep_max_px=r_max,
+                                         smooth_sigma_px=cfg.cepstrum_smooth_px, workers=1, power=power)
             ang[a:b], sep[a:b], conf[a:b] = pk.angle_rad, pk.separation_px, pk.confidence
+
+        # chunks on parallel threads, one FFT thread each: numpy and the FFTs release the GIL, so the
+        # whole per-window pipeline runs on every core (not only the transforms)
+        from em3d_core.runtime import max_threads
+        starts = range(0, gv, rows)
+        threads = min(max_threads() if workers is None or workers < 0 else max(1, workers), len(starts))
+        if threads > 1:
+            with ThreadPoolExecutor(threads) as ex:
+                list(ex.map(chunk, starts))
+        else:
+            for a in starts:
+                chunk(a)
     raw_depth = depth_from_angle(ang, cal).reshape(gv, gu) if n else np.zeros((gv, gu))
     conf = conf.reshape(gv, gu)
     if n:

@@ -46,11 +46,19 @@ Stages (names as in :attr:`ReconstructionResult.timings_s`):
 Output grid ("working grid"): full resolution for "paper", the superpixel grid (H/2 x W/2) for
 "improved"; :attr:`ReconstructionResult.binning` says which. Pixel (i, j) of the working grid is
 centred at frame pixel ``(b i + (b - 1)/2, b j + (b - 1)/2)`` with ``b`` the binning.
+
+Speed (``python -m benchmark.speed_reconstruct``). Per-pixel full-grid arithmetic runs in row strips
+(:data:`STRIP_ROWS`: temporaries stay in cache and in the allocator's heap; first touches of fresh
+pages are expensive in the project's VMs, see :mod:`em3d_core.runtime`); sines and cosines of
+float32 data (AoLP, DoLP) in float32; independent work (depth-cue window batches, the segments of
+the joint solve and of the relief fit, the joint solve's two families, separate filters, strips) on
+up to :func:`em3d_core.runtime.max_threads` threads, with the results of the serial loop.
 """
 from __future__ import annotations
 
 import dataclasses
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -60,7 +68,7 @@ from scipy import ndimage
 from em3d_core import stokes as st
 from em3d_core.camera import Camera, Reconstruction
 from em3d_core.completion import complete_depth, reject_far_from_median, reject_outliers
-from em3d_core.continuity import Continuity, dolp_continuity
+from em3d_core.continuity import Continuity, block_share, dolp_continuity
 from em3d_core.depth_cue import DepthCue, diffraction_depth, s0_sliding_sum
 from em3d_core.disambiguation import (choose_family, depth_normals, reference_angles, reference_vector,
                                       resolve_azimuth, wrap_angle)
@@ -214,16 +222,60 @@ def _seg_block_mean(seg: np.ndarray, d: int, fill: float, make=None) -> np.ndarr
     r0, r1 = rows[0] // d, rows[-1] // d + 1
     c0, c1 = cols[0] // d, cols[-1] // d + 1
     box = (slice(r0 * d, r1 * d), slice(c0 * d, c1 * d))
-    out[r0:r1, c0:c1] = block_mean(make(box) if make is not None else seg[box].astype(float), d)
+    out[r0:r1, c0:c1] = block_mean(make(box), d) if make is not None else block_share(seg[box], d)
     return out
 
 
-def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray) -> np.ndarray:
-    """``sfp.normals_from_angles(theta, phi, view_dirs=rays)``, component by component on contiguous
-    planes (no (h, w, 3) temporaries but the output), the sines and cosines in float32
-    (:func:`_cos_sin32`): the same normals to ~1e-7.
+def _seg_means(seg: np.ndarray, d: int, make) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+    """Share of each ``d`` x ``d`` block in ``seg`` and the means over the block's ``seg`` pixels of the
+    maps ``make(box)`` returns (NaN where none): ``_seg_block_mean(seg, d, 0.0)`` and
+    ``_seg_block_mean(seg, d, nan, lambda bx: where(seg[bx], m[bx], nan))`` for each map ``m``
+    (the same sums), with one count pass and only on the blocks that meet ``seg``.
     """
-    r = [np.ascontiguousarray(rays[..., i]) for i in range(3)]
+    from em3d_core.continuity import _block_sum
+
+    h, w = seg.shape
+    hs, ws = h // d, w // d
+    rows = np.flatnonzero(seg.any(axis=1)[:hs * d])
+    cols = np.flatnonzero(seg.any(axis=0)[:ws * d])
+    share = np.zeros((hs, ws))
+    if rows.size == 0 or cols.size == 0:
+        return share, tuple(np.full((hs, ws), np.nan) for _ in make((slice(0, 0), slice(0, 0))))
+    r0, r1 = rows[0] // d, rows[-1] // d + 1
+    c0, c1 = cols[0] // d, cols[-1] // d + 1
+    box = (slice(r0 * d, r1 * d), slice(c0 * d, c1 * d))
+    sb = seg[box]
+    cnt = _block_sum(sb.view(np.uint8), d)
+    share[r0:r1, c0:c1] = cnt / (d * d)
+    means = []
+    for m in make(box):
+        out = np.full((hs, ws), np.nan)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[r0:r1, c0:c1] = np.where(cnt > 0, _block_sum(np.where(sb, m, 0.0), d) / np.maximum(cnt, 1), np.nan)
+        means.append(out)
+    return share, tuple(means)
+
+
+def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray, *, strip_rows: int = 64) -> np.ndarray:
+    """``sfp.normals_from_angles(theta, phi, view_dirs=rays)``, NaN angles taken as 0.
+
+    Component by component on contiguous planes, in strips of ``strip_rows`` rows (the temporaries
+    stay in cache and never need fresh pages; only the (h, w, 3) output is full size), the sines
+    and cosines in float32 (:func:`_cos_sin32`): the same normals to ~1e-7.
+    """
+    out = np.empty(np.shape(theta) + (3,))
+
+    def strip(r0: int) -> None:
+        sl = slice(r0, r0 + strip_rows)
+        _normals_strip(np.nan_to_num(theta[sl]), np.nan_to_num(phi[sl]), rays[sl], out[sl])
+
+    _map_parallel(strip, list(range(0, out.shape[0], strip_rows)))      # disjoint rows
+    return out
+
+
+def _normals_strip(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray, out: np.ndarray) -> None:
+    """:func:`_normals_about_rays` of one strip, into ``out`` (same arithmetic as sfp.ray_frame)."""
+    r = [rays[..., i] for i in range(3)]
     nrm = np.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])          # np.linalg.norm's sum order
     dx, dy, dz = r[0] / nrm, r[1] / nrm, r[2] / nrm
     if np.any(dz <= -1 + 1e-12):
@@ -238,8 +290,6 @@ def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray) ->
     xyq *= q
     bxy = b * xyq
     axy = a * xyq
-    del xyq
-    out = np.empty(theta.shape + (3,))
     t = dx * dx
     t *= q
     np.subtract(1, t, out=t)
@@ -259,7 +309,6 @@ def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray) ->
     t -= b * dy
     t -= ct * dz
     out[..., 2] = t
-    return out
 
 
 def _cos_sin32(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -303,7 +352,7 @@ def _polarization(raw: np.ndarray, camera: Camera, method: str, cfg: Reconstruct
     s = st.correct_extinction(st.stokes_from_intensities(planes), transmission=sensor.polarizer_transmission,
                               extinction_ratio=sensor.extinction_ratio)
     if cfg.stokes_sigma_px > 0:
-        s = np.stack([ndimage.gaussian_filter(c, cfg.stokes_sigma_px) for c in s])
+        s = np.stack(_map_parallel(lambda c: ndimage.gaussian_filter(c, cfg.stokes_sigma_px), list(s)))
     dolp = st.dolp(s).astype(np.float64)
     aolp = st.aolp(s).astype(np.float64)
     return s[0].astype(np.float64), dolp, aolp, 2, sat
@@ -332,23 +381,24 @@ def _lerp_axis(a: np.ndarray, c: np.ndarray, axis: int) -> np.ndarray:
         return np.repeat(a, c.size, axis=axis)
     c = np.clip(np.asarray(c, dtype=np.float64), 0, n - 1)
     i0 = np.minimum(c.astype(np.intp), n - 2)              # c >= 0: truncation is floor
-    f = c - i0
+    f = (c - i0).astype(a.dtype)
     a0, a1 = np.take(a, i0, axis=axis), np.take(a, i0 + 1, axis=axis)
     f = f[:, None] if axis == 0 else f
     return a0 + f * (a1 - a0)
 
 
-def _bilinear_grid(a: np.ndarray, rv: np.ndarray, ru: np.ndarray) -> np.ndarray:
+def _bilinear_grid(a: np.ndarray, rv: np.ndarray, ru: np.ndarray, *, dtype=np.float64) -> np.ndarray:
     """``a`` (gv, gu) bilinearly at every (rv[i], ru[j]): (rv.size, ru.size), edge values beyond.
 
     The same values as ``ndimage.map_coordinates(a, meshgrid(rv, ru), order=1, mode="nearest")``
     (to rounding), separably: along the columns on the coarse rows, then along the rows -- a few
-    passes over the output instead of a general per-point interpolation.
+    passes over the output instead of a general per-point interpolation. ``dtype``: of the arithmetic
+    and the result (float32 where only signs of the result are used).
     """
-    a = np.asarray(a, dtype=np.float64)
+    a = np.asarray(a, dtype=dtype)
     rv, ru = np.asarray(rv, dtype=np.float64), np.asarray(ru, dtype=np.float64)
     if rv.size == 0 or ru.size == 0:
-        return np.zeros((rv.size, ru.size))
+        return np.zeros((rv.size, ru.size), dtype=dtype)
     # only the coarse rows the output reaches
     lo = int(np.clip(np.floor(rv.min()), 0, a.shape[0] - 1))
     hi = int(np.clip(np.ceil(rv.max()), 0, a.shape[0] - 1)) + 1
@@ -365,9 +415,37 @@ def _fill_box(out: np.ndarray, seg: np.ndarray, cells: np.ndarray, rv: np.ndarra
     if rows.size == 0:
         return
     cols = np.flatnonzero(seg.any(axis=0))
-    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-    vals = _bilinear_grid(cells, rv[box[0]], ru[box[1]])
-    np.copyto(out[box], vals, where=seg[box])
+    c0, c1 = cols[0], cols[-1] + 1
+    for r0, r1 in _strips(rows[0], rows[-1] + 1):
+        np.copyto(out[r0:r1, c0:c1], _bilinear_grid(cells, rv[r0:r1], ru[c0:c1]), where=seg[r0:r1, c0:c1])
+
+
+#: rows per strip of the full-grid per-pixel stages: their temporaries (a few MB) stay in cache and
+#: in the allocator's heap (fresh pages cost ~10 us each to touch in these VMs)
+STRIP_ROWS = 64
+
+
+def _strips(r0: int, r1: int, rows: int = STRIP_ROWS):
+    """(start, stop) row ranges of at most ``rows`` rows covering [r0, r1)."""
+    return ((a, min(a + rows, r1)) for a in range(r0, r1, rows))
+
+
+def _zenith_into(theta: np.ndarray, dolp: np.ndarray, n_s: float, mask: np.ndarray | None = None) -> None:
+    """``theta[mask] = zenith_from_dolp_diffuse(clip(dolp, 0, 1), n_s)[mask]`` (all pixels without
+    ``mask``), strip by strip (the same values)."""
+    rows = np.flatnonzero(mask.any(axis=1)) if mask is not None else np.arange(theta.shape[0])
+    if rows.size == 0:
+        return
+
+    def strip(r: tuple[int, int]) -> None:
+        r0, r1 = r
+        if mask is None:
+            theta[r0:r1] = zenith_from_dolp_diffuse(np.clip(dolp[r0:r1], 0, 1), n_s)
+        else:
+            m = mask[r0:r1]
+            theta[r0:r1][m] = zenith_from_dolp_diffuse(np.clip(dolp[r0:r1][m], 0, 1), n_s)
+
+    _map_parallel(strip, list(_strips(rows[0], rows[-1] + 1)))          # disjoint rows
 
 
 def _nearest_cells(cells: np.ndarray, rv: np.ndarray, ru: np.ndarray) -> np.ndarray:
@@ -495,12 +573,25 @@ def _depth_markers(cue: DepthCue, shape: tuple[int, int], b: int, cfg: Reconstru
 
 
 def _edge_strength(dolp: np.ndarray, s0: np.ndarray, signal: np.ndarray) -> np.ndarray:
-    """Edge map for the watershed: gradient magnitudes of DoLP and log S0, each scaled by its median."""
-    out = np.zeros(dolp.shape)
-    for img in (np.nan_to_num(dolp), np.log(np.maximum(s0, 1e-6 * max(float(np.max(s0)), 1e-30)))):
+    """Edge map for the watershed: gradient magnitudes of DoLP and log S0, each scaled by its median.
+
+    float32 (the DoLP and S0 are float32 data; the map only orders the watershed's flooding).
+    """
+    top = 1e-6 * max(float(np.max(s0)), 1e-30)
+
+    def scaled(img: np.ndarray) -> np.ndarray:
         g = ndimage.gaussian_gradient_magnitude(img, 2.0)
         scale = float(np.median(g[signal])) if signal.any() else 1.0
-        out += g / (scale if scale > 0 else 1.0)
+        g /= np.float32(scale if scale > 0 else 1.0)
+        return g
+
+    # the two maps on parallel threads (scipy.ndimage and numpy release the GIL)
+    g_dolp, g_s0 = _map_parallel(scaled, [lambda: np.nan_to_num(dolp.astype(np.float32)),
+                                          lambda: np.log(np.maximum(s0.astype(np.float32), np.float32(top)))],
+                                 call=True)
+    out = np.zeros(dolp.shape, np.float32)
+    out += g_dolp
+    out += g_s0
     return out
 
 
@@ -574,7 +665,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     level = float(np.percentile(s0[::4, ::4], 99.9))
     signal = (s0 > cfg.dark_fraction * level) & ~sat & np.isfinite(dolp)
     x, y, rays = _grid_rays(camera, shape, b)
-    theta_raw = zenith_from_dolp_diffuse(np.clip(dolp, 0, 1), cfg.initial_ns)
+    theta_raw = np.empty(shape)
+    _zenith_into(theta_raw, dolp, cfg.initial_ns)
     lap("polarimetry")
 
     # 2 ---------------------------------------------------------------- diffraction depth cue
@@ -604,7 +696,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         if signal.size > 300_000:          # a full frame: the watershed on 2x2 blocks, labels repeated back
             from em3d_core.continuity import block_mean
             mk = markers[::2, ::2]
-            lab2 = watershed_segments(mk, block_mean(edges, 2), block_mean(signal.astype(float), 2) > 0.5,
+            lab2 = watershed_segments(mk, block_mean(edges, 2), block_share(signal, 2) > 0.5,
                                       min_px=max(1, cfg.min_segment_px // 4))
             labels = np.where(signal, upsample_nearest(lab2, 2, shape), 0).astype(np.int32)
         else:
@@ -622,7 +714,6 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     # 4 ---------------------------------------------------------------- completion per segment
     completed = np.full(shape, np.nan)
     seg_windows: dict[int, int] = {}
-    cue_valid_px = _nearest_cells(cue.valid, rv, ru)
     for k in range(1, n_seg + 1):
         seg = labels == k
         region_cells = _cell_fractions(seg, cue, b, 0.25) > 0.5          # window centre in the segment
@@ -654,7 +745,6 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     lap("completion")
 
     # 5 ---------------------------------------------------------------- normals of the depth, azimuth
-    edge = ndimage.binary_erosion(labels > 0, iterations=2) if n_seg else np.zeros(shape, bool)
     joint: dict[int, float] = {}
     if improved:
         pol_vec = _dolp_vector(dolp, aolp)
@@ -683,14 +773,27 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     ns = {}
     unresolved: set[int] = set()
     theta = np.full(shape, np.nan)
-    s22 = edge & cue_valid_px & np.isfinite(theta_diff) & np.isfinite(dolp)     # pixels usable by Eq. S22
+    s22_cache: list[np.ndarray] = []
+
+    def s22() -> np.ndarray:
+        """Pixels usable by Eq. S22 (built once, only where Eq. S22 runs)."""
+        if not s22_cache:
+            edge = ndimage.binary_erosion(labels > 0, iterations=2) if n_seg else np.zeros(shape, bool)
+            cue_valid_px = _nearest_cells(cue.valid, rv, ru)
+            s22_cache.append(edge & cue_valid_px & np.isfinite(theta_diff) & np.isfinite(dolp))
+        return s22_cache[0]
+
+    # the relief fits of the segments are independent (each reads only its own pixels): in parallel
+    fitted = [k for k in range(1, n_seg + 1) if k in families] if improved else []
+    relief = dict(zip(fitted, _map_parallel(
+        lambda k: _relief_index(k, labels, dolp, phi, cue, camera, b, cfg,
+                                hypotheses=HYPOTHESES[:1] if k in joint else HYPOTHESES), fitted)))
     for k in range(1, n_seg + 1):
         seg = labels == k
         if k not in families:
             continue
         if improved:
-            nk, shift, fam, margin, determined = _relief_index(
-                k, labels, dolp, phi, cue, camera, b, cfg, hypotheses=HYPOTHESES[:1] if k in joint else HYPOTHESES)
+            nk, shift, fam, margin, determined = relief[k]
             if np.isfinite(nk):
                 if k not in joint:       # (the joint solve already fixed the azimuth and family)
                     phi[seg] = wrap_angle(phi[seg] + shift)
@@ -698,7 +801,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
                 if not determined:
                     unresolved.add(k)
             else:                        # too few windows on the segment: Eq. S22, weighted
-                sel = seg & s22 & (dolp > cfg.min_dolp)
+                sel = seg & s22() & (dolp > cfg.min_dolp)
                 wts = index_sensitivity(dolp[sel], cfg.initial_ns)
                 nk = fit_surface_index(dolp[sel], theta_diff[sel], weights=wts, ns_min=cfg.ns_min,
                                        ns_max=cfg.ns_max, method="bounded", xatol=1e-4)
@@ -707,16 +810,17 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             if not np.isfinite(nk) or min(nk - cfg.ns_min, cfg.ns_max - nk) < 0.02:
                 unresolved.add(k)
         else:
-            sel = seg & s22
+            sel = seg & s22()
             nk = fit_surface_index(dolp[sel], theta_diff[sel], ns_min=cfg.ns_min, ns_max=cfg.ns_max,
                                    method="grid")
         if not np.isfinite(nk):
             nk = cfg.initial_ns
         ns[k] = cfg.initial_ns if k in unresolved else nk
-        theta[seg] = zenith_from_dolp_diffuse(np.clip(dolp[seg], 0, 1), cfg.initial_ns if k in unresolved else nk)
-    normals = _normals_about_rays(np.nan_to_num(theta), np.nan_to_num(phi), rays)
+        _zenith_into(theta, dolp, cfg.initial_ns if k in unresolved else nk, seg)
+    normals = _normals_about_rays(theta, phi, rays)
     have = np.isfinite(theta) & np.isfinite(phi)
-    normals = np.where(have[..., None], normals, np.nan)
+    if not have.all():
+        normals[~have] = np.nan
     lap("surface_index")
 
     # 7, 8 ---------------------------------------------------------- integration + absolute depth
@@ -800,9 +904,9 @@ def _disambiguate_improved(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarra
     seg_cs: dict[int, np.ndarray] = {}
     for k in range(1, int(labels.max()) + 1):
         seg = labels == k
-        if not np.any(np.isfinite(completed[seg])):
+        if not np.any(seg & np.isfinite(completed)):
             continue
-        seg_c = block_mean(seg.astype(float), c) > 0.5
+        seg_c = block_share(seg, c) > 0.5
         wfam = np.where(seg_c & (dolp_c > cfg.min_dolp), np.sin(np.nan_to_num(td_c)) ** 2, 0.0)
         families[k] = choose_family(aolp_c, pd_c, wfam)
         seg_cs[k] = seg_c
@@ -880,25 +984,23 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
     h, w = labels.shape
     out: dict[int, float] = {}
     pol_cache: dict[int, tuple] = {}
-    dcos, dsin = pol_vec if pol_vec is not None else (None, None)
+    dcos, dsin = pol_vec if pol_vec is not None else _dolp_vector(dolp, aolp)
 
     def polarization(d: int):
         """DoLP, AoLP and the solve grid's coordinates at ``d`` (the same for every segment: once per d)."""
-        nonlocal dsin, dcos
         if d not in pol_cache:
-            if dsin is None:
-                dcos, dsin = _dolp_vector(dolp, aolp)
             pol_cache[d] = (block_mean(dolp, d), 0.5 * np.arctan2(block_mean(dsin, d), block_mean(dcos, d)),
                             _solve_grid(labels.shape, b, d, camera))
         return pol_cache[d]
 
-    for k in range(1, int(labels.max()) + 1):
+    def one(k: int) -> None:
+        """The joint solve of segment k (writes phi on its pixels, families[k], out[k])."""
         if k not in families:
-            continue
+            return
         seg = (labels == k) & np.isfinite(dolp) & np.isfinite(aolp)
         gi, gj, zc = _prior_windows(seg, cue, b, cfg)
         if zc.size < cfg.min_joint_windows:
-            continue
+            return
         def grid(d: int):
             seg_s = _seg_block_mean(seg, d, 0.0) > 0.99
             # polarization of every pixel (the occluding-contour condition looks across the segment's edge)
@@ -922,10 +1024,13 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
         d_f = max(d, int(np.ceil(np.sqrt(seg.sum() / cfg.joint_family_unknowns))))
         seg_s, dolp_s, aolp_s, noise, opts = grid(d_f)
         if seg_s.sum() < 16:
-            continue
+            return
         cost = {}
-        for fam in ("diffuse", "specular"):
-            r = solve_signed_depth(seg_s, dolp_s, aolp_s + (np.pi / 2 if fam == "specular" else 0.0), **opts)
+        # (the two families are independent solves: in parallel too)
+        fams = ("diffuse", "specular")
+        for fam, r in zip(fams, _map_parallel(
+                lambda f: solve_signed_depth(seg_s, dolp_s, aolp_s + (np.pi / 2 if f == "specular" else 0.0), **opts),
+                list(fams))):
             cost[fam] = r.integrability + r.misfit / cfg.cue_sigma_rel ** 2
         # diffuse (the paper's single model) unless specular fits decisively better
         fam = "specular" if cost["specular"] < RELIEF_DECISIVE * cost["diffuse"] else "diffuse"
@@ -950,19 +1055,58 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
         _, (iy, ix) = ndimage.distance_transform_edt(~seg_s, return_indices=True)
         rows, cols = np.flatnonzero(seg.any(axis=1)), np.flatnonzero(seg.any(axis=0))
         box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-        gx = _bilinear_grid(rx[iy, ix], (np.arange(h)[box[0]] - (d - 1) / 2) / d, (np.arange(w)[box[1]] - (d - 1) / 2) / d)
-        gy = _bilinear_grid(ry[iy, ix], (np.arange(h)[box[0]] - (d - 1) / 2) / d, (np.arange(w)[box[1]] - (d - 1) / 2) / d)
-        # azimuth_candidates(aolp [+ pi/2], family="diffuse") without its (2, N) stack (the same values:
-        # mod(a, 2 pi) for a in [0, 4 pi) is a or a - 2 pi, both exact)
-        a_pi = (aolp[box] + (np.pi / 2 if fam == "specular" else 0.0)) + np.pi
-        two_pi = 2 * np.pi
-        cand0 = np.where(a_pi >= two_pi, a_pi - two_pi, a_pi) - np.pi
-        a_pi += np.pi
-        cand1 = np.where(a_pi >= two_pi, a_pi - two_pi, a_pi) - np.pi
-        c0, s0 = _cos_sin32(cand0)
-        pos = c0 * gx + s0 * gy >= 0
-        np.copyto(phi[box], np.where(pos, cand0, cand1), where=seg[box])
+        # (float32: only the sign of the dot product below is used), strip by strip
+        rx, ry = rx[iy, ix], ry[iy, ix]
+        ru_b = (np.arange(w)[box[1]] - (d - 1) / 2) / d
+        for r0, r1 in _strips(box[0].start, box[0].stop):
+            sb = (slice(r0, r1), box[1])
+            rv_b = (np.arange(r0, r1) - (d - 1) / 2) / d
+            gx = _bilinear_grid(rx, rv_b, ru_b, dtype=np.float32)
+            gy = _bilinear_grid(ry, rv_b, ru_b, dtype=np.float32)
+            # azimuth_candidates(aolp [+ pi/2], family="diffuse") without its (2, N) stack (the same
+            # values: mod(a, 2 pi) for a in [0, 4 pi) is a or a - 2 pi, both exact)
+            a_pi = (aolp[sb] + (np.pi / 2 if fam == "specular" else 0.0)) + np.pi
+            cand0 = _wrap_shifted(a_pi)
+            a_pi += np.pi
+            cand1 = _wrap_shifted(a_pi)
+            c0, s0 = _cos_sin32(cand0)
+            c0 *= gx
+            s0 *= gy
+            c0 += s0
+            np.copyto(cand0, cand1, where=c0 < 0)
+            np.copyto(phi[sb], cand0, where=seg[sb])
         out[k] = res.misfit
+
+    # segments are independent (each writes only its own pixels): one thread per core
+    _map_parallel(one, [k for k in range(1, int(labels.max()) + 1) if k in families])
+    return out
+
+
+def _map_parallel(fn, items: list, *, call: bool = False) -> list:
+    """``[fn(x) for x in items]`` (``fn(x())`` with ``call``), on one thread per core when there are
+    several items.
+
+    For independent pieces of work that spend their time in numpy, scipy.ndimage and SuperLU, which
+    release the GIL: per-segment solves (each writes only its own pixels), separate image filters.
+    The results are those of the serial loop.
+    """
+    from em3d_core.runtime import max_threads
+
+    run = (lambda x: fn(x())) if call else fn
+    threads = min(max_threads(), len(items))
+    if threads <= 1:
+        return [run(x) for x in items]
+    with ThreadPoolExecutor(threads) as pool:
+        return list(pool.map(run, items))
+
+
+def _wrap_shifted(a: np.ndarray) -> np.ndarray:
+    """``np.mod(a, 2 pi) - pi`` for ``a`` in [0, 4 pi) (the same bits: the mod is ``a`` or the exact
+    ``a - 2 pi``), without numpy's slow float mod."""
+    two_pi = 2 * np.pi
+    out = a.copy()
+    np.subtract(a, two_pi, out=out, where=a >= two_pi)
+    out -= np.pi
     return out
 
 
@@ -973,6 +1117,10 @@ def _solve_grid(shape: tuple[int, int], b: int, d: int, camera: Camera) -> tuple
     return x, y, rays, camera.focal_px / (b * d)
 
 
+#: the relief fit's solve grid holds at most ~this many cells per segment
+RELIEF_MAX_CELLS = 10000.0
+#: the improved integration's solve grid holds at most ~this many cells (all segments)
+INTEGRATION_MAX_CELLS = 40000.0
 #: a hypothesis replaces the depth-referenced azimuth choice only if its relief misfit is below this
 #: fraction of the latter's
 RELIEF_DECISIVE = 0.7
@@ -1011,11 +1159,9 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     if good.sum() < 6:
         return nan
     h, w = labels.shape
-    d = max(int(cfg.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / 10000.0))))
-    seg_s = _seg_block_mean(seg, d, 0.0) > 0.99
-    dolp_s = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], dolp[bx], np.nan))
-    cx = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], _cos_sin32(phi[bx])[0], np.nan))
-    cy = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], _cos_sin32(phi[bx])[1], np.nan))
+    d = max(int(cfg.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / RELIEF_MAX_CELLS))))
+    seg_s, (dolp_s, cx, cy) = _seg_means(seg, d, lambda bx: (dolp[bx],) + _cos_sin32(phi[bx]))
+    seg_s = seg_s > 0.99
     phi_s = np.arctan2(cy, cx)
     seg_s &= np.isfinite(dolp_s) & np.isfinite(phi_s)
     if seg_s.sum() < 16:
@@ -1148,20 +1294,30 @@ def _integrate_improved(normals, completed, labels, solvable, camera: Camera, b:
     """Weighted least squares of log-depth gradients with the completed depth as prior."""
     from em3d_core.continuity import block_mean
 
-    d = max(1, int(cfg.integration_downsample), int(np.ceil(np.sqrt(solvable.sum() / 40000.0))))
+    d = max(1, int(cfg.integration_downsample), int(np.ceil(np.sqrt(solvable.sum() / INTEGRATION_MAX_CELLS))))
     h, w = labels.shape
     hs, ws = h // d, w // d
     if d > 1:
+        from em3d_core.continuity import _block_sum
+
+        # block means over the solvable pixels (block_mean's sums, with one count for all maps)
+        crop = (slice(0, hs * d), slice(0, ws * d))
+        sol = solvable[crop]
+        cnt = _block_sum(sol.view(np.uint8), d)
         lab_s = labels[d // 2::d, d // 2::d][:hs, :ws]
-        ok_s = block_mean(solvable.astype(float), d) > 0.99
-        n_s = np.stack([block_mean(np.where(solvable, normals[..., i], np.nan), d) for i in range(3)], axis=-1)
+        ok_s = cnt / (d * d) > 0.99
+
+        def mean_on_solvable(a: np.ndarray) -> np.ndarray:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                return np.where(cnt > 0, _block_sum(np.where(sol, a, 0.0), d) / np.maximum(cnt, 1), np.nan)
+
+        n_s = np.stack([mean_on_solvable(normals[crop][..., i]) for i in range(3)], axis=-1)
         n_s /= np.linalg.norm(n_s, axis=-1, keepdims=True)
-        prior_s = block_mean(np.log(np.where(solvable, completed, np.nan)), d)
-        # block labels must be pure
-        pure = np.ones((hs, ws), bool)
-        for k in np.unique(lab_s):
-            frac = block_mean((labels == k).astype(float), d)
-            pure &= ~((lab_s == k) & (frac < 0.99))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            prior_s = mean_on_solvable(np.log(np.where(sol, completed[crop], 1.0)))
+        # block labels must be pure: 99 % of the block carries the label of its centre pixel
+        same = labels[crop].reshape(hs, d, ws, d) == lab_s[:, None, :, None]
+        pure = _block_sum(same.reshape(hs * d, ws * d).view(np.uint8), d) / (d * d) >= 0.99
         ok_s &= pure & (lab_s > 0)
     else:
         lab_s, ok_s, n_s = labels, solvable & (labels > 0), normals
@@ -1187,14 +1343,17 @@ def _integrate_improved(normals, completed, labels, solvable, camera: Camera, b:
         if not good.any():
             return np.full(labels.shape, np.nan)
         out = np.full(labels.shape, np.nan)
-        for k in range(1, int(labels.max()) + 1):
+        rv = (np.arange(h) - (d - 1) / 2) / d
+        ru = (np.arange(w) - (d - 1) / 2) / d
+
+        def fill(k: int) -> None:
             gk = good & (lab_s == k)
             if not gk.any():
-                continue
+                return
             _, (iy, ix) = ndimage.distance_transform_edt(~gk, return_indices=True)
-            rv = (np.arange(h) - (d - 1) / 2) / d
-            ru = (np.arange(w) - (d - 1) / 2) / d
             _fill_box(out, (labels == k) & solvable, logz[iy, ix], rv, ru)
+
+        _map_parallel(fill, list(range(1, int(labels.max()) + 1)))      # each writes its own pixels
         return np.exp(out)
     return np.exp(logz)
 

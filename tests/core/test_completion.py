@@ -44,3 +44,17 @@ def test_far_from_median_drops_an_isolated_wrong_window_and_keeps_relief():
     # fewer than three values: nothing to vote with, nothing dropped
     two = np.array([[0.8, 1.2, np.nan]])
     np.testing.assert_array_equal(reject_far_from_median(two, rel_floor=0.005), two)
+
+
+def test_nanmedian_without_warnings_equals_numpy(rng):
+    import warnings
+
+    from em3d_core.completion import _nanmedian0
+
+    a = rng.random((9, 6, 7))
+    a[rng.random(a.shape) < 0.6] = np.nan
+    a[:, 0, 0] = np.nan                                   # an all-NaN column
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ref = np.nanmedian(a, axis=0)
+    np.testing.assert_array_equal(_nanmedian0(a), ref)
