@@ -7,15 +7,40 @@ diffuse inversion of Eq. 2 (:func:`em3d_core.sfp.zenith_from_dolp_diffuse`).
 * method "bounded": :func:`scipy.optimize.minimize_scalar` (bounded Brent) to ``xatol``, with
   weights (the improved method weighs each pixel by how strongly its zenith depends on n_s, so that
   near-frontal pixels, whose zenith hardly depends on it, do not drown the fit).
+
+Eq. S22 compares the DoLP's zenith with the zenith of the *completed* depth, a surface smoothed at
+the cue's window scale (96 px windows, Gaussian completion): its slopes are the differentiated cue
+noise near the apex (zenith biased high) and flattened near the limb (biased low), so Eq. S22's
+index carries both biases. The improved method's relief fit (:func:`fit_relief_index`) compares
+depth *values* at the cue's own scale instead (a documented improvement, the paper's Eq. S22 stays
+the paper method):
+
+* the relief integrated from the polarization normals is averaged over each cue window with the
+  cepstrum's weight (the power spectrum of a Hann-windowed patch weighs each pixel by the window
+  squared, :func:`window_average_matrix`) before it is compared with that window's depth;
+* the DoLP is debiased for noise (:func:`debias_dolp`): the magnitude of noisy Stokes components
+  is biased up (Rice), which near a frontal apex (true DoLP ~0.001, measured ~0.015) makes the
+  zenith 20-30 deg too steep and the fitted index high;
+* windows whose residual is an outlier (a wrong cepstrum peak: tens of mm) are dropped (MAD clip);
+* "determined" is a statistical statement: the 1-sigma uncertainty of n_s from the misfit's
+  curvature, the residual variance and the effective number of independent windows (overlapping
+  windows correlate, :func:`window_correlation`) must be at most ``sigma_max``.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Callable
+
 import numpy as np
+from scipy import ndimage
 from scipy.optimize import minimize_scalar
 
-from em3d_core.sfp import zenith_from_dolp_diffuse
+from em3d_core.integration import PoissonSystem, log_depth_gradients
+from em3d_core.sfp import normals_from_angles, zenith_from_dolp_diffuse
 
-__all__ = ["fit_surface_index", "index_sensitivity", "fit_index_by_relief", "relief_misfit"]
+__all__ = ["fit_surface_index", "index_sensitivity", "fit_index_by_relief", "relief_misfit", "ReliefFit",
+           "fit_relief_index", "window_average_matrix", "window_correlation", "stokes_noise_sigma",
+           "debias_dolp", "polarization_relief"]
 
 _MAX_SAMPLES = 200_000
 
@@ -119,3 +144,267 @@ def relief_misfit(relief: np.ndarray, cue_log_depth: np.ndarray, weights: np.nda
     d = cue_log_depth[ok] - relief[ok]
     c = np.sum(w * d) / np.sum(w)
     return float(np.sum(w * (d - c) ** 2) / np.sum(w))
+
+
+# ------------------------------------------------------------------ relief fit at the cue's scale
+def _cepstrum_weight_1d(window_px: float, spacing_px: float, offsets: np.ndarray) -> np.ndarray:
+    """Squared Hann window of ``window_px`` pixels at ``offsets`` (grid cells of ``spacing_px``) from its centre."""
+    t = np.asarray(offsets, float) * spacing_px / max(window_px - 1.0, 1.0)       # -0.5 .. 0.5 inside
+    return np.where(np.abs(t) < 0.5, (0.5 * (1.0 + np.cos(2 * np.pi * t))) ** 2, 0.0)
+
+
+def window_average_matrix(rv: np.ndarray, ru: np.ndarray, shape: tuple[int, int], *, window_px: float,
+                          spacing_px: float, cell_weights: np.ndarray | None = None):
+    """Sparse (K, H*W) matrix: row k averages a grid map over cue window k with the cepstrum's weight.
+
+    Parameters
+    ----------
+    rv, ru : (K,) window centres in (fractional) cells of the grid (row, col).
+    shape : (H, W) of the grid.
+    window_px : the sub-image size on the sensor (pixels); spacing_px : sensor pixels per grid cell.
+    cell_weights : (H, W) >= 0, optional: each cell's share of the window's spectral energy besides
+        the window (the squared intensity: texture fluctuations scale with the shading).
+
+    Notes
+    -----
+    The cue's depth of a window is the DH rotation of its Hann-windowed power spectrum, in which each
+    pixel counts with the window squared (times its texture energy, random and not modelled). The
+    weights are normalized to sum to 1 per row over the cells inside the grid.
+    """
+    from scipy import sparse
+
+    rv = np.asarray(rv, float)
+    ru = np.asarray(ru, float)
+    h, w = shape
+    half = int(np.ceil(0.5 * window_px / spacing_px)) + 1
+    off = np.arange(-half, half + 1)
+    cv = np.floor(rv).astype(int)[:, None] + off                     # (K, S) cell rows
+    cu = np.floor(ru).astype(int)[:, None] + off
+    wv = _cepstrum_weight_1d(window_px, spacing_px, cv - rv[:, None]) * ((cv >= 0) & (cv < h))
+    wu = _cepstrum_weight_1d(window_px, spacing_px, cu - ru[:, None]) * ((cu >= 0) & (cu < w))
+    wgt = wv[:, :, None] * wu[:, None, :]                             # (K, S, S)
+    cols = np.clip(cv, 0, h - 1)[:, :, None] * w + np.clip(cu, 0, w - 1)[:, None, :]
+    if cell_weights is not None:
+        wgt = wgt * np.nan_to_num(np.asarray(cell_weights, float)).ravel()[cols]
+    wgt /= np.maximum(wgt.sum(axis=(1, 2), keepdims=True), 1e-300)
+    rows = np.broadcast_to(np.arange(rv.size)[:, None, None], wgt.shape)
+    keep = wgt > 0
+    return sparse.csr_matrix((wgt[keep], (rows[keep], cols[keep])), shape=(rv.size, h * w))
+
+
+def window_correlation(window_px: float, stride_px: float) -> float:
+    """Variance inflation of a mean over a grid of overlapping cue windows (1 = independent).
+
+    The noise of two windows ``s`` apart correlates like their squared-Hann weights overlap
+    (``rho(s) = sum w(t) w(t + s) / sum w(t)^2``, the correlation of two such averages of white
+    noise); over a 2-D grid of stride ``stride_px`` the factor is ``(sum_k rho(k stride))^2``, and
+    ``K / factor`` is the effective number of independent windows.
+    """
+    t = np.arange(-int(window_px), int(window_px) + 1, dtype=float)
+    wt = _cepstrum_weight_1d(window_px, 1.0, t)
+    e = np.sum(wt * wt)
+    total = 0.0
+    for k in range(-int(np.ceil(window_px / stride_px)), int(np.ceil(window_px / stride_px)) + 1):
+        s = int(round(k * stride_px))
+        total += float(np.sum(wt * np.roll(wt, s)) / e) if abs(s) < wt.size else 0.0
+    return total ** 2
+
+
+def stokes_noise_sigma(q: np.ndarray, u: np.ndarray, mask: np.ndarray, *, smooth_px: float = 0.0,
+                       block: int = 1) -> float:
+    """Noise (standard deviation per component) of the normalized Stokes ``q = S1/S0``, ``u = S2/S0``.
+
+    From the high-pass residual (each value minus its 3x3 mean) over the segment's interior, robustly
+    (MAD: the limb's curvature is a minority), scaled by the response of the residual filter to
+    white noise that was first smoothed by a Gaussian of ``smooth_px`` (the improved polarimetry's
+    Stokes smoothing; 0 = none). ``block`` > 1: the noise of the mean of ``block`` x ``block``
+    blocks of that grid instead (neighbours are correlated by the smoothing).
+    """
+    imp = np.zeros((41, 41))
+    imp[20, 20] = 1.0
+    g = ndimage.gaussian_filter(imp, smooth_px) if smooth_px > 0 else imp
+
+    def hp(a):
+        return a - ndimage.uniform_filter(a, 3, mode="nearest")
+
+    gb = ndimage.uniform_filter(g, block, mode="constant") if block > 1 else g
+    gain = float(np.sqrt(np.sum(gb ** 2) / np.sum(hp(g) ** 2)))
+    m = np.asarray(mask, bool) & np.isfinite(q) & np.isfinite(u)
+    inner = ndimage.binary_erosion(m, iterations=2)
+    if inner.sum() < 50:
+        return float("nan")
+    r = np.concatenate([hp(np.where(m, q, 0.0))[inner], hp(np.where(m, u, 0.0))[inner]])
+    return gain * 1.4826 * float(np.median(np.abs(r - np.median(r))))
+
+
+def debias_dolp(dolp: np.ndarray, sigma: float) -> np.ndarray:
+    """DoLP with the noise bias of its magnitude removed: ``sqrt(max(DoLP^2 - 2 sigma^2, 0))``.
+
+    ``sigma`` is the noise of each normalized Stokes component (:func:`stokes_noise_sigma`, scaled to
+    the grid of ``dolp``); ``E[DoLP_measured^2] = DoLP^2 + 2 sigma^2`` for Gaussian component noise.
+    """
+    d = np.asarray(dolp, float)
+    if not np.isfinite(sigma) or sigma <= 0:
+        return d
+    return np.sqrt(np.maximum(d * d - 2.0 * sigma * sigma, 0.0))
+
+
+@dataclass(frozen=True)
+class ReliefFit:
+    """Result of :func:`fit_relief_index`.
+
+    n_s : the fitted index (NaN: too few windows); sigma : its 1-sigma uncertainty (inf: the misfit
+    has no curvature); determined : ``sigma <= sigma_max`` and not on the search bounds;
+    misfit : weighted mean squared log-depth residual at n_s; windows, rejected : cue windows used and
+    dropped as outliers; split : the indices of the less and the more n-sensitive half of the windows
+    (the consistency test).
+    """
+
+    n_s: float
+    sigma: float
+    determined: bool
+    misfit: float
+    windows: int
+    rejected: int
+    split: tuple[float, float] = (float("nan"), float("nan"))
+
+
+def fit_relief_index(relief_of_index: Callable[[float], np.ndarray], target: np.ndarray, *, ns_min: float,
+                     ns_max: float, weights: np.ndarray | None = None, correlation: float = 1.0,
+                     sigma_max: float = 0.015, clip: float = 3.5, xatol: float = 1e-3, step: float = 0.02
+                     ) -> ReliefFit:
+    """n_s whose polarization relief best matches the cue's log depths, with its uncertainty.
+
+    Parameters
+    ----------
+    relief_of_index : n -> (K,) relative log depth of the integrated surface at the K cue windows
+        (window-averaged as the cue sees it), for index n.
+    target : (K,) log of the cue depths.
+    weights : (K,) >= 0, optional.
+    correlation : variance inflation of overlapping windows (:func:`window_correlation`).
+    sigma_max : largest 1-sigma uncertainty of a *determined* index.
+    clip : windows with a residual beyond ``clip`` robust standard deviations at the first fit are
+        dropped (wrong cepstrum peaks), then the index is refitted.
+    step : half-width (index units) of the finite difference of the misfit's curvature.
+
+    Notes
+    -----
+    ``c(n)`` is the weighted mean squared residual after the best offset (:func:`relief_misfit`).
+    With residual variance ``s^2 = c(n_s) K / (K - 2)`` and ``K_eff = K / correlation`` independent
+    windows, ``chi^2(n) = K_eff c(n) / s^2`` and ``sigma = (d^2 chi^2 / dn^2 / 2)^(-1/2)``
+    (``Delta chi^2 = 1``). The index is also reported undetermined within ``2 step`` of a search
+    bound. Systematic errors of the relief model (the DoLP's PSF blur at the limb) are not in sigma;
+    the residual variance includes their random part. More than 5 % of the windows (at least 3)
+    dropped as outliers also makes the index undetermined: the model does not describe the segment.
+    """
+    t = np.asarray(target, float)
+    w0 = np.ones(t.size) if weights is None else np.asarray(weights, float)
+    ok = np.isfinite(t) & (w0 > 0)
+    nan = ReliefFit(float("nan"), float("inf"), False, float("nan"), int(ok.sum()), 0)
+    if ok.sum() < 6:
+        return nan
+
+    def cost_with(w):
+        return lambda n: relief_misfit(relief_of_index(float(n)), t, w)
+
+    n1 = fit_index_by_relief(cost_with(np.where(ok, w0, 0.0)), ns_min=ns_min, ns_max=ns_max, xatol=xatol)
+    if not np.isfinite(n1):
+        return nan
+    r = t - relief_of_index(n1)
+    fin = ok & np.isfinite(r)
+    med = np.median(r[fin])
+    mad = 1.4826 * np.median(np.abs(r[fin] - med))
+    keep = fin & (np.abs(r - med) <= clip * max(mad, 1e-12))
+    w = np.where(keep, w0, 0.0)
+    k = int(keep.sum())
+    if k < 6:
+        return nan
+    cost = cost_with(w)
+    lo, hi = max(ns_min, n1 - 0.2), min(ns_max, n1 + 0.2)
+    n2 = float(minimize_scalar(cost, bounds=(lo, hi), method="bounded", options={"xatol": xatol}).x)
+    c0 = cost(n2)
+    # Gauss-Newton about n2: residual r_i = t_i - c - relief_i(n2) - J_i dn, J = d relief / dn
+    na, nb = max(n2 - step, ns_min + 1e-6), min(n2 + step, ns_max)
+    jac = (relief_of_index(nb) - relief_of_index(na)) / (nb - na)
+    r0 = t - relief_of_index(n2)
+
+    def linear_fit(sel):
+        ws = np.where(sel, w, 0.0)
+        if np.count_nonzero(ws) < 3:
+            return float("nan"), float("inf")
+        jc = jac - np.sum(ws * jac) / ws.sum()
+        rc = r0 - np.sum(ws * r0) / ws.sum()
+        info = np.sum(ws * jc * jc)
+        kk = np.count_nonzero(ws)
+        keff = (ws.sum() ** 2 / np.sum(ws * ws)) / max(correlation, 1.0)
+        s2 = np.sum(ws * (rc - jc * (np.sum(ws * jc * rc) / info if info > 0 else 0.0)) ** 2) / ws.sum() * kk / max(kk - 2, 1)
+        if not info > 0 or not s2 > 0:
+            return float("nan"), float("inf")
+        # info / sum(w) is the weighted mean square of J; K_eff independent windows
+        return (float(n2 + np.sum(ws * jc * rc) / info),
+                float(np.sqrt(s2 / (keff * info / ws.sum()))))
+
+    n_lin, sigma = linear_fit(keep)
+    # consistency: the windows most and least sensitive to n_s (the limb's and the apex's) must agree
+    sens = np.abs(jac - np.median(jac[keep]))
+    split = keep & (sens > np.median(sens[keep]))
+    n_hi, s_hi = linear_fit(split)
+    n_lo, s_lo = linear_fit(keep & ~split)
+    consistent = bool(np.isfinite(n_hi) and np.isfinite(n_lo)
+                      and abs(n_hi - n_lo) <= 3.0 * np.hypot(s_hi, s_lo))
+    if consistent:
+        # their difference beyond its noise is a systematic error (the cue's slope-dependent bias, the
+        # DoLP's blur near the limb) that the full fit, led by the limb's windows, carries as a whole
+        sigma = float(np.sqrt(sigma ** 2 + max(0.0, (n_hi - n_lo) ** 2 - s_hi ** 2 - s_lo ** 2)))
+    on_bound = min(n2 - ns_min, ns_max - n2) < 2 * step
+    rejected = int(fin.sum()) - k
+    # Gaussian residuals pass a 3.5-sigma clip but for ~0.05 %; many more outliers mean the relief
+    # model does not describe the segment (two objects in one segment, a depth step), so no claim
+    adequate = rejected <= max(2, int(0.05 * fin.sum())) and consistent
+    return ReliefFit(n2, sigma, bool(sigma <= sigma_max and not on_bound and adequate), float(c0), k, rejected,
+                     (n_lo, n_hi))
+
+
+def polarization_relief(dolp: np.ndarray, phi: np.ndarray, mask: np.ndarray, x: np.ndarray, y: np.ndarray,
+                        rays: np.ndarray, focal_px: float, average, *, weights: np.ndarray | None = None
+                        ) -> Callable[[float], Callable[[float], np.ndarray]]:
+    """The relief test's model: log depth integrated from the polarization normals, seen by the cue.
+
+    Parameters
+    ----------
+    dolp, phi : (H, W) DoLP and azimuth (rad) on the solve grid; mask : (H, W) bool, pixels integrated.
+    x, y : (H, W) normalized image coordinates; rays : (H, W, 3) unit view rays; focal_px : focal
+        length in cells of this grid.
+    average : (K, H*W) sparse window averages (:func:`window_average_matrix`).
+    weights : (H, W) integration weights (:class:`~em3d_core.integration.PoissonSystem`).
+
+    Returns
+    -------
+    make(shift) -> relief(n): for an azimuth shift (rad; pi = the flipped field, +-pi/2 = specular) a
+    function of the index giving the (K,) relative log depths at the windows (memoized: the scans and
+    Brent searches revisit indices). Normals ``sin(theta) (cos(phi) e1 + sin(phi) e2) + cos(theta) e3``
+    about each ray, theta from Eq. 2 (:func:`~em3d_core.sfp.zenith_from_dolp_diffuse`); integrated
+    by weighted least squares (zero mean: the offset is free), extended outside ``mask`` by the
+    nearest value so that windows reaching past it read the surface's edge.
+    """
+    dolp = np.asarray(dolp, float)
+    system = PoissonSystem(mask, weights=weights)
+    _, (iy, ix) = ndimage.distance_transform_edt(~mask, return_indices=True)
+    zero = np.zeros(dolp.shape)
+    e1 = normals_from_angles(zero + np.pi / 2, zero, view_dirs=rays)
+    e2 = normals_from_angles(zero + np.pi / 2, zero + np.pi / 2, view_dirs=rays)
+    e3 = normals_from_angles(zero, zero, view_dirs=rays)
+
+    def make(shift: float) -> Callable[[float], np.ndarray]:
+        a_vec = np.cos(phi + shift)[..., None] * e1 + np.sin(phi + shift)[..., None] * e2
+        memo: dict[float, np.ndarray] = {}
+
+        def relief(n: float) -> np.ndarray:
+            key = float(n)
+            if key not in memo:
+                theta = zenith_from_dolp_diffuse(dolp, n)[..., None]
+                p, q = log_depth_gradients(np.sin(theta) * a_vec + np.cos(theta) * e3, x, y, focal_px)
+                memo[key] = average @ system.solve(p, q)[iy, ix].ravel()
+            return memo[key]
+        return relief
+    return make
