@@ -247,9 +247,15 @@ class Reconstruction:
     integration_downsample: int = 2      # solve grid = working grid / this
     joint_azimuth: bool = True           # improved: azimuth sign from the joint polarization/cue solve
                                          # (em3d_core.polarization_depth)
-    ns_min_chi2: float = 0.0             # improved: n_s counts as determined only if the relief misfit's
-                                         # chi-square rises by this 0.05 away (4 = 2 sigma; 0 = off: on the
-                                         # simulated scenes every fit is then undetermined)
+    ns_min_chi2: float = 0.0             # improved: n_s counts as determined only if the relief fit's
+                                         # chi-square rises by this 0.05 away, (0.05 / sigma)^2 (4 = 2 sigma;
+                                         # 0 = off)
+    ns_max_sigma: float = 0.0            # improved: n_s counts as determined only if its 1-sigma uncertainty
+                                         # (surface_index.fit_relief_index: misfit curvature against the
+                                         # cue's residual noise, plus the apex/limb split's disagreement) is
+                                         # at most this; 0.015 names a material within 0.03 at 2 sigma. 0 =
+                                         # off (the default: on, the quick suite's two gated n_s claims,
+                                         # sigma 0.27 and 1.4, become undetermined and their gates NaN)
     cue_sigma_rel: float = 0.005         # relative noise of one raw cue window (joint azimuth solve's prior)
     sign_smoothness: float = 1.0         # joint solve: smoothness of the azimuth sign field (x a pixel's data)
     convexity_weight: float = 0.0        # joint solve: convexity prior (azimuth toward rising DoLP), 0 = off
@@ -267,7 +273,7 @@ class Reconstruction:
     def validate(self, where: str) -> None:
         if self.method not in ("paper", "improved"):
             raise InputError(f"must be 'paper' or 'improved', got {self.method!r}", field=f"{where}.method")
-        _nonneg(self, where, "median_size_px", "completion_sigma_px", "stokes_sigma_px", "min_dolp", "convexity_weight", "contour_weight", "ns_min_chi2",
+        _nonneg(self, where, "median_size_px", "completion_sigma_px", "stokes_sigma_px", "min_dolp", "convexity_weight", "contour_weight", "ns_min_chi2", "ns_max_sigma",
                 "confidence_threshold", "dark_fraction", "min_texture_snr")
         _positive(self, where, "dcd_downsample", "gdolp_threshold", "dcd_threshold_px", "window_px",
                   "stride_px", "ring_min_factor", "ring_max_factor", "cepstrum_smooth_px", "depth_jump_rel",

@@ -34,9 +34,13 @@ Stages (names as in :attr:`ReconstructionResult.timings_s`):
    "improved": the relief test -- the polarization normals are integrated for trial indices and
    compared with the raw cue depths (values, not their noisy local slopes); without the joint solve,
    four azimuth hypotheses (as chosen, flipped, specular +-90 deg) are tried and replace the step-5
-   choice only when clearly better. An index the misfit does not pin (on the search bounds, or, with
-   ``ns_min_chi2`` > 0, a chi-square rise below it 0.05 away) is reported undetermined (the assumed
-   1.5, ``n_s_resolved`` false, material unknown) and 1.5 is used for shading.
+   choice only when clearly better. The comparison is at the cue's scale
+   (:func:`em3d_core.surface_index.fit_relief_index`: squared-Hann window averages of the relief,
+   noise-debiased DoLP, the PSF-blurred limb band left out, outlier windows dropped) and gives the
+   index's uncertainty ``n_s_sigma``. An index the misfit does not pin (on the search bounds, too
+   many outlier windows, apex and limb windows inconsistent, or, with ``ns_max_sigma`` > 0, a sigma
+   above it, or with ``ns_min_chi2`` > 0 a chi-square rise below it 0.05 away) is reported
+   undetermined (the assumed 1.5, ``n_s_resolved`` false, material unknown) and 1.5 is used for shading.
 7. ``integration``  -- "paper": Frankot-Chellappa of the orthographic slopes per segment, then Eq. S23;
    "improved": weighted least squares of the perspective log-depth gradients with the completed depth
    as a weak prior (``prior_weight``: it sets the level, the normals the shape; grazing normals
@@ -94,6 +98,7 @@ class SegmentResult:
     raw_depth_windows: int = 0
     mean_depth_m: float = float("nan")
     n_s_resolved: bool = True
+    n_s_sigma: float = float("nan")      # improved: 1-sigma uncertainty of n_s from the relief fit
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -548,6 +553,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
 
     # 6 ---------------------------------------------------------------- surface index per segment
     ns = {}
+    sigmas: dict[int, float] = {}
     unresolved: set[int] = set()
     theta = np.full(shape, np.nan)
     s22 = edge & cue_valid_px & np.isfinite(theta_diff) & np.isfinite(dolp)     # pixels usable by Eq. S22
@@ -556,7 +562,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         if k not in families:
             continue
         if improved:
-            nk, shift, fam, margin, determined = _relief_index(
+            nk, shift, fam, margin, determined, sigmas[k] = _relief_index(
                 k, labels, dolp, phi, cue, camera, b, cfg, hypotheses=HYPOTHESES[:1] if k in joint else HYPOTHESES)
             if np.isfinite(nk):
                 if k not in joint:       # (the joint solve already fixed the azimuth and family)
@@ -608,7 +614,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             label=k, n_s=float(nk), material=identify_material(nk, table) if k not in unresolved else "unknown",
             pixels=int(seg.sum()),
             family=fam, family_score=float(score), raw_depth_windows=seg_windows.get(k, 0),
-            n_s_resolved=k not in unresolved,
+            n_s_resolved=k not in unresolved, n_s_sigma=float(sigmas.get(k, float("nan"))),
             mean_depth_m=float(np.nanmean(zk)) if np.isfinite(zk).any() else float("nan")))
     lap("material")
     timings["total"] = time.perf_counter() - t_start
@@ -846,42 +852,54 @@ HYPOTHESES = ((0.0, "diffuse"), (np.pi, "diffuse"), (np.pi / 2, "specular"), (-n
 
 def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray, cue: DepthCue,
                   camera: Camera, b: int, cfg: Reconstruction, *, hypotheses=HYPOTHESES
-                  ) -> tuple[float, float, str, float, bool]:
+                  ) -> tuple[float, float, str, float, bool, float]:
     """n_s of segment k by matching the integrated polarization relief to the raw cue depth.
 
     The relaxed azimuth field is consistent but its global sense (and the polarization family) can
     still be wrong where the coarse depth's slopes are noise; four hypotheses (diffuse, flipped,
     specular +- pi/2) are tried, each on a short n_s scan, and the one whose relief matches the cue
     depth best is kept -- a decision that uses the depth values of the whole segment rather than
-    their local derivatives.
+    their local derivatives. The index is then fitted by :func:`em3d_core.surface_index.fit_relief_index`
+    at the cue's own scale: noise-debiased DoLP, the limb band the PSF blurs (half the lobe
+    separation) left out of the integration, the relief averaged over each cue window as the
+    cepstrum weighs it, outlier windows dropped.
 
     Returns
     -------
-    n_s (NaN when the segment has too few cue windows), the azimuth shift to apply, the family, and
-    the hypothesis margin (best misfit / second best, < 1), and whether the cue determines n_s at
-    all: the misfit, in units of its own residual variance over the K windows
-    (``K (c(n +- 0.05) - c(n)) / c(n)``, a chi-square difference), must rise by at least
-    ``Reconstruction.ns_min_chi2`` 0.05 away from the best index on both sides -- where the cue's
-    noise is of the order of the object's relief the curve is flat and the best index is noise
-    (0, the default, keeps only the search-bound rule).
+    n_s (NaN when the segment has too few cue windows), the azimuth shift to apply, the family, the
+    hypothesis margin (best misfit / second best, < 1), whether the cue determines n_s (its 1-sigma
+    uncertainty at most ``Reconstruction.ns_max_sigma``, off the search bounds, and, with
+    ``ns_min_chi2`` > 0, a chi-square rise ``(0.05 / sigma)^2`` of at least that), and that sigma.
     """
-    from em3d_core.continuity import block_mean
-    from em3d_core.surface_index import fit_index_by_relief, relief_misfit
+    from em3d_core.surface_index import (debias_dolp, fit_relief_index, polarization_relief, relief_misfit,
+                                         stokes_noise_sigma, window_average_matrix, window_correlation)
 
-    nan = (float("nan"), 0.0, "diffuse", float("nan"), False)
+    nan = (float("nan"), 0.0, "diffuse", float("nan"), False, float("inf"))
     seg = (labels == k) & np.isfinite(phi) & np.isfinite(dolp)
     inside = _cell_fractions(seg, cue, b, 1.0) > 0.9
     good = inside & cue.valid
     if good.sum() < 6:
         return nan
-    h, w = labels.shape
     d = max(int(cfg.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / 10000.0))))
     seg_s = _seg_block_mean(seg, d, 0.0) > 0.99
-    dolp_s = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], dolp[bx], np.nan))
+    # normalized Stokes (q, u) averaged before the magnitude, then debiased for noise (the magnitude of
+    # noisy components is biased up: a frontal apex would look 20-30 deg steep)
+    qs = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], dolp[bx] * np.cos(2 * phi[bx]), np.nan))
+    us = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], dolp[bx] * np.sin(2 * phi[bx]), np.nan))
+    rows, cols = np.flatnonzero(seg.any(axis=1)), np.flatnonzero(seg.any(axis=0))
+    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    noise = stokes_noise_sigma(dolp[box] * np.cos(2 * phi[box]), dolp[box] * np.sin(2 * phi[box]), seg[box],
+                               smooth_px=cfg.stokes_sigma_px if b > 1 else 0.0, block=d)
+    dolp_s = debias_dolp(np.hypot(qs, us), noise)
     cx = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], np.cos(phi[bx]), np.nan))
     cy = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], np.sin(phi[bx]), np.nan))
     phi_s = np.arctan2(cy, cx)
     seg_s &= np.isfinite(dolp_s) & np.isfinite(phi_s)
+    # the limb band within half the lobe separation is blurred with the background (DoLP far too low)
+    sep = camera.calibration.lobe_separation_px if camera.calibration is not None else 0.0
+    core = ndimage.binary_erosion(seg_s, iterations=max(1, int(round(0.5 * sep / (b * d)))))
+    if core.sum() >= 16:
+        seg_s = core
     if seg_s.sum() < 16:
         return nan
     xs, ys, rays_s, f_s = _solve_grid(labels.shape, b, d, camera)
@@ -891,38 +909,19 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     ru = (cue.centres_u[gj] - off) / (b * d)
     target = np.log(cue.depth_m[gi, gj])
     wts = np.ones(target.size)
+    avg = window_average_matrix(rv, ru, seg_s.shape, window_px=cue.window_px, spacing_px=b * d)
     dolp_c = np.clip(np.nan_to_num(dolp_s), 0, 1)
-    phi_c = np.nan_to_num(phi_s)
     # grazing pixels (limbs) carry huge, unreliable slopes: weights from the zenith at the initial index
-    system = PoissonSystem(seg_s, weights=_grazing_weights(np.cos(zenith_from_dolp_diffuse(dolp_c, cfg.initial_ns))))
-    _, (iy, ix) = ndimage.distance_transform_edt(~seg_s, return_indices=True)
-    # n(theta, phi) = sin(theta) (cos(phi) e1 + sin(phi) e2) + cos(theta) e3 about each ray
-    zero = np.zeros(phi_c.shape)
-    e1 = normals_from_angles(zero + np.pi / 2, zero, view_dirs=rays_s)
-    e2 = normals_from_angles(zero + np.pi / 2, zero + np.pi / 2, view_dirs=rays_s)
-    e3 = normals_from_angles(zero, zero, view_dirs=rays_s)
-
-    def make_cost(shift: float):
-        a_vec = np.cos(phi_c + shift)[..., None] * e1 + np.sin(phi_c + shift)[..., None] * e2
-        memo: dict[float, float] = {}       # the scans and the Brent search revisit indices
-
-        def cost(n: float) -> float:
-            key = float(n)
-            if key not in memo:
-                theta = zenith_from_dolp_diffuse(dolp_c, n)[..., None]
-                p, q = log_depth_gradients(np.sin(theta) * a_vec + np.cos(theta) * e3, xs, ys, f_s)
-                relf = system.solve(p, q)[iy, ix]
-                at = ndimage.map_coordinates(relf, [rv, ru], order=1, mode="nearest")
-                memo[key] = relief_misfit(at, target, wts)
-            return memo[key]
-        return cost
+    make_relief = polarization_relief(
+        dolp_c, np.nan_to_num(phi_s), seg_s, xs, ys, rays_s, f_s, avg,
+        weights=_grazing_weights(np.cos(zenith_from_dolp_diffuse(dolp_c, cfg.initial_ns))))
 
     scan = np.linspace(cfg.ns_min, cfg.ns_max, 5)
     results = []
     for shift, fam in hypotheses:
-        cost = make_cost(shift)
-        vals = [cost(n) for n in scan]
-        results.append((np.nanmin(vals) if np.any(np.isfinite(vals)) else np.inf, shift, fam, cost))
+        relief = make_relief(shift)
+        vals = [relief_misfit(relief(n), target, wts) for n in scan]
+        results.append((np.nanmin(vals) if np.any(np.isfinite(vals)) else np.inf, shift, fam, relief))
     # the depth-referenced choice (hypothesis 0) stands unless another fits clearly better: where the
     # cue's relief is within its noise all four fit alike and the test must not flip a good choice
     default = results[0]
@@ -932,11 +931,11 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     second = min(others, key=lambda r: r[0]) if others else None
     margin = (float(best[0] / second[0]) if second is not None and second[0] > 0 and np.isfinite(second[0])
               else float("nan"))
-    n_s = fit_index_by_relief(best[3], ns_min=cfg.ns_min, ns_max=cfg.ns_max, xatol=1e-3)
-    c0 = best[3](n_s)
-    rise = [best[3](min(max(n_s + dn, cfg.ns_min + 1e-6), cfg.ns_max)) for dn in (-0.05, 0.05)]
-    determined = bool(np.isfinite(c0) and c0 > 0 and target.size * (min(rise) - c0) / c0 >= cfg.ns_min_chi2)
-    return n_s, best[1], best[2], margin, determined
+    fit = fit_relief_index(best[3], target, ns_min=cfg.ns_min, ns_max=cfg.ns_max, weights=wts,
+                           correlation=window_correlation(cue.window_px, cue.stride_px),
+                           sigma_max=cfg.ns_max_sigma if cfg.ns_max_sigma > 0 else float("inf"))
+    determined = fit.determined and (cfg.ns_min_chi2 <= 0 or (0.05 / fit.sigma) ** 2 >= cfg.ns_min_chi2)
+    return fit.n_s, best[1], best[2], margin, determined, fit.sigma
 
 
 def _grazing_weights(cos_theta: np.ndarray) -> np.ndarray:

@@ -81,6 +81,23 @@ def test_sphere_before_a_wall_is_segmented_and_disambiguated(sphere):
         assert seg.n_s == cam.reconstruction.initial_ns and seg.material == "unknown"
 
 
+def test_small_sphere_index_is_flagged_undetermined_not_wrong(sphere):
+    """The 15 mm sphere at 0.6 m: the cue's per-window noise (~1.7 mm) is of the order of its 7.5 mm
+    relief over ~30 windows, so the relief fit's uncertainty is far above the 0.015 of a claim; with
+    that test on (``ns_max_sigma``) the index is reported undetermined (assumed index, material
+    unknown), with its uncertainty, instead of a wrong value."""
+    import dataclasses
+
+    cam, sc, _ = sphere
+    strict = dataclasses.replace(cam, reconstruction=dataclasses.replace(cam.reconstruction, ns_max_sigma=0.015))
+    res = reconstruct(sc["raw"], strict, method="improved")
+    on_sphere = _on_grid(sc["mask"].astype(float), res.binning) > 0.99
+    seg = next(s for s in res.segments if s.label == np.bincount(res.labels[on_sphere]).argmax())
+    assert not seg.n_s_resolved
+    assert seg.n_s == cam.reconstruction.initial_ns and seg.material == "unknown"
+    assert seg.n_s_sigma > 0.015
+
+
 def test_save_result_writes_every_output(sphere, tmp_path):
     cam, sc, res = sphere
     summary = save_result(res, tmp_path / "out")
