@@ -890,7 +890,7 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
     noise = stokes_noise_sigma(dolp[box] * np.cos(2 * phi[box]), dolp[box] * np.sin(2 * phi[box]), seg[box],
                                smooth_px=cfg.stokes_sigma_px if b > 1 else 0.0, block=d)
-    dolp_s = debias_dolp(np.hypot(qs, us), noise)
+    dolp_s = debias_dolp(np.hypot(qs, us), noise, mask=seg_s, size=3)
     cx = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], np.cos(phi[bx]), np.nan))
     cy = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], np.sin(phi[bx]), np.nan))
     phi_s = np.arctan2(cy, cx)

@@ -237,16 +237,26 @@ def stokes_noise_sigma(q: np.ndarray, u: np.ndarray, mask: np.ndarray, *, smooth
     return gain * 1.4826 * float(np.median(np.abs(r - np.median(r))))
 
 
-def debias_dolp(dolp: np.ndarray, sigma: float) -> np.ndarray:
-    """DoLP with the noise bias of its magnitude removed: ``sqrt(max(DoLP^2 - 2 sigma^2, 0))``.
+def debias_dolp(dolp: np.ndarray, sigma: float, *, mask: np.ndarray | None = None, size: int = 1) -> np.ndarray:
+    """DoLP with the noise bias of its magnitude removed: ``sqrt(max(<DoLP^2> - 2 sigma^2, 0))``.
 
     ``sigma`` is the noise of each normalized Stokes component (:func:`stokes_noise_sigma`, scaled to
     the grid of ``dolp``); ``E[DoLP_measured^2] = DoLP^2 + 2 sigma^2`` for Gaussian component noise.
+    ``<.>`` is the mean over ``size`` x ``size`` neighbours inside ``mask`` (``size`` 1: none): the
+    subtraction then acts on a less noisy estimate of DoLP^2, so that fewer values are clipped at 0
+    (a per-pixel subtraction overcorrects where DoLP ~ sigma: the square root of a clipped noisy
+    difference is biased).
     """
     d = np.asarray(dolp, float)
     if not np.isfinite(sigma) or sigma <= 0:
         return d
-    return np.sqrt(np.maximum(d * d - 2.0 * sigma * sigma, 0.0))
+    p2 = d * d
+    if size > 1:
+        m = np.isfinite(p2) if mask is None else (np.asarray(mask, bool) & np.isfinite(p2))
+        num = ndimage.uniform_filter(np.where(m, p2, 0.0), size, mode="constant")
+        den = ndimage.uniform_filter(m.astype(float), size, mode="constant")
+        p2 = np.where(m, num / np.maximum(den, 1e-12), p2)
+    return np.sqrt(np.maximum(p2 - 2.0 * sigma * sigma, 0.0))
 
 
 @dataclass(frozen=True)
