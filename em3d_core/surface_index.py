@@ -299,13 +299,19 @@ def fit_relief_index(relief_of_index: Callable[[float], np.ndarray], target: np.
 
     Notes
     -----
-    ``c(n)`` is the weighted mean squared residual after the best offset (:func:`relief_misfit`).
-    With residual variance ``s^2 = c(n_s) K / (K - 2)`` and ``K_eff = K / correlation`` independent
-    windows, ``chi^2(n) = K_eff c(n) / s^2`` and ``sigma = (d^2 chi^2 / dn^2 / 2)^(-1/2)``
-    (``Delta chi^2 = 1``). The index is also reported undetermined within ``2 step`` of a search
-    bound. Systematic errors of the relief model (the DoLP's PSF blur at the limb) are not in sigma;
-    the residual variance includes their random part. More than 5 % of the windows (at least 3)
-    dropped as outliers also makes the index undetermined: the model does not describe the segment.
+    ``c(n)`` is the weighted mean squared residual after the best offset (:func:`relief_misfit`),
+    minimized by a scan and Brent (:func:`fit_index_by_relief`), then again without the outlier
+    windows. About the minimum the relief is linearized, ``relief_i(n) ~ relief_i(n_s) + J_i dn``
+    (``J`` by central differences ``step`` away); with the residual variance ``s^2`` (K windows, two
+    parameters: offset and index) and ``K_eff = K / correlation`` independent windows the
+    statistical uncertainty is ``s / sqrt(K_eff mean((J - mean J)^2))`` (Gauss-Newton,
+    ``Delta chi^2 = 1``). The same linear fit on the half of the windows most sensitive to n (the
+    limb's) and on the other half (the apex's) gives two indices; their difference beyond its
+    noise is added in quadrature as a systematic error (the cue's slope-dependent bias, the DoLP's
+    blur near the limb), and a difference above 3 combined sigma, or more than 5 % of the windows
+    (at least 3) dropped as outliers, makes the index undetermined: the relief model does not
+    describe the segment (two objects in one segment, a depth step). Within ``2 step`` of a search
+    bound the index is undetermined as well.
     """
     t = np.asarray(target, float)
     w0 = np.ones(t.size) if weights is None else np.asarray(weights, float)
@@ -362,10 +368,12 @@ def fit_relief_index(relief_of_index: Callable[[float], np.ndarray], target: np.
     n_lo, s_lo = linear_fit(keep & ~split)
     consistent = bool(np.isfinite(n_hi) and np.isfinite(n_lo)
                       and abs(n_hi - n_lo) <= 3.0 * np.hypot(s_hi, s_lo))
-    if consistent:
+    if np.isfinite(n_hi) and np.isfinite(n_lo):
         # their difference beyond its noise is a systematic error (the cue's slope-dependent bias, the
         # DoLP's blur near the limb) that the full fit, led by the limb's windows, carries as a whole
         sigma = float(np.sqrt(sigma ** 2 + max(0.0, (n_hi - n_lo) ** 2 - s_hi ** 2 - s_lo ** 2)))
+    else:
+        sigma = float("inf")
     on_bound = min(n2 - ns_min, ns_max - n2) < 2 * step
     rejected = int(fin.sum()) - k
     # Gaussian residuals pass a 3.5-sigma clip but for ~0.05 %; many more outliers mean the relief
