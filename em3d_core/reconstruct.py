@@ -887,7 +887,10 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     qs = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], dolp[bx] * np.cos(2 * phi[bx]), np.nan))
     us = _seg_block_mean(seg, d, np.nan, lambda bx: np.where(seg[bx], dolp[bx] * np.sin(2 * phi[bx]), np.nan))
     rows, cols = np.flatnonzero(seg.any(axis=1)), np.flatnonzero(seg.any(axis=0))
-    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    # the noise from the central (at most 512 x 512) part of the segment's box: enough samples
+    rc0, cc0 = (rows[0] + rows[-1]) // 2, (cols[0] + cols[-1]) // 2
+    box = (slice(max(rows[0], rc0 - 256), min(rows[-1] + 1, rc0 + 256)),
+           slice(max(cols[0], cc0 - 256), min(cols[-1] + 1, cc0 + 256)))
     noise = stokes_noise_sigma(dolp[box] * np.cos(2 * phi[box]), dolp[box] * np.sin(2 * phi[box]), seg[box],
                                smooth_px=cfg.stokes_sigma_px if b > 1 else 0.0, block=d)
     dolp_s = debias_dolp(np.hypot(qs, us), noise, mask=seg_s, size=3)

@@ -230,10 +230,11 @@ def stokes_noise_sigma(q: np.ndarray, u: np.ndarray, mask: np.ndarray, *, smooth
     gb = ndimage.uniform_filter(g, block, mode="constant") if block > 1 else g
     gain = float(np.sqrt(np.sum(gb ** 2) / np.sum(hp(g) ** 2)))
     m = np.asarray(mask, bool) & np.isfinite(q) & np.isfinite(u)
-    inner = ndimage.binary_erosion(m, iterations=2)
-    if inner.sum() < 50:
+    inner = np.flatnonzero(ndimage.binary_erosion(m, iterations=2))
+    if inner.size < 50:
         return float("nan")
-    r = np.concatenate([hp(np.where(m, q, 0.0))[inner], hp(np.where(m, u, 0.0))[inner]])
+    inner = inner[::max(1, inner.size // _MAX_SAMPLES)]         # the MAD needs no more samples
+    r = np.concatenate([hp(np.where(m, q, 0.0)).ravel()[inner], hp(np.where(m, u, 0.0)).ravel()[inner]])
     return gain * 1.4826 * float(np.median(np.abs(r - np.median(r))))
 
 
