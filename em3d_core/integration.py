@@ -189,6 +189,13 @@ class PoissonSystem:
             ok &= we > 0
             edges.append((axis, ok, idx[a][ok], idx[b][ok], we[ok]))
         self._edges = edges
+        # flat pixel indices of each edge's two ends (the gradients are read there only)
+        flat = np.arange(h * w).reshape(h, w)
+        self._ends = []
+        for axis, ok, _, _, _ in edges:
+            a = (slice(None), slice(None, -1)) if axis == 1 else (slice(None, -1), slice(None))
+            b = (slice(None), slice(1, None)) if axis == 1 else (slice(1, None), slice(None))
+            self._ends.append((flat[a][ok], flat[b][ok]))
         tails = np.concatenate([e[2] for e in edges])
         heads = np.concatenate([e[3] for e in edges])
         we = np.concatenate([e[4] for e in edges])
@@ -217,14 +224,12 @@ class PoissonSystem:
         out = np.full((h, w), np.nan)
         if not self.n:
             return out
-        p = np.nan_to_num(np.asarray(p, dtype=np.float64))
-        q = np.nan_to_num(np.asarray(q, dtype=np.float64))
+        pf = np.asarray(p, dtype=np.float64).ravel()
+        qf = np.asarray(q, dtype=np.float64).ravel()
         g = []
-        for axis, ok, _, _, _ in self._edges:
-            if axis == 1:
-                g.append((0.5 * (p[:, 1:] + p[:, :-1]))[ok])
-            else:
-                g.append((0.5 * (q[1:, :] + q[:-1, :]))[ok])
+        for (axis, _, _, _, _), (fa, fb) in zip(self._edges, self._ends):
+            v = pf if axis == 1 else qf
+            g.append(0.5 * (np.nan_to_num(v[fb]) + np.nan_to_num(v[fa])))     # mean of the two ends
         g = np.concatenate(g)
         b = self._D.T @ (self._we * g)
         if self.has_prior and prior is not None:

@@ -1173,15 +1173,21 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     e2 = normals_from_angles(zero + np.pi / 2, zero + np.pi / 2, view_dirs=rays_s)
     e3 = normals_from_angles(zero, zero, view_dirs=rays_s)
 
+    # the integration reads the gradients on the solved cells only: evaluate them there
+    m = system.mask
+    dolp_m, xs_m, ys_m, e3_m = dolp_c[m], xs[m], ys[m], e3[m]
+
     def make_cost(shift: float):
-        a_vec = np.cos(phi_c + shift)[..., None] * e1 + np.sin(phi_c + shift)[..., None] * e2
+        a_vec = (np.cos(phi_c + shift)[..., None] * e1 + np.sin(phi_c + shift)[..., None] * e2)[m]
         memo: dict[float, float] = {}       # the scans and the Brent search revisit indices
 
         def cost(n: float) -> float:
             key = float(n)
             if key not in memo:
-                theta = zenith_from_dolp_diffuse(dolp_c, n)[..., None]
-                p, q = log_depth_gradients(np.sin(theta) * a_vec + np.cos(theta) * e3, xs, ys, f_s)
+                theta = zenith_from_dolp_diffuse(dolp_m, n)[..., None]
+                pm, qm = log_depth_gradients(np.sin(theta) * a_vec + np.cos(theta) * e3_m, xs_m, ys_m, f_s)
+                p, q = np.zeros(m.shape), np.zeros(m.shape)
+                p[m], q[m] = pm, qm
                 relf = system.solve(p, q)[iy, ix]
                 at = ndimage.map_coordinates(relf, [rv, ru], order=1, mode="nearest")
                 memo[key] = relief_misfit(at, target, wts)
