@@ -85,7 +85,7 @@ def evaluate(gates: list[Gate], values: dict[str, dict[str, dict[str, float]]]) 
 GATED_METRICS: dict[str, dict[str, tuple[str, float, float]]] = {
     "em3d_improved": {"depth.normalized_error": ("max", 0.5, 0.0005), "depth.completeness": ("min", 0.0, 0.05),
                       "normals.mean_deg": ("max", 0.25, 1.0), "azimuth.accuracy": ("min", 0.0, 0.03),
-                      "n_s_error": ("max", 0.5, 0.01)},
+                      "n_s_error": ("max", 0.5, 0.01), "n_s_wrong": ("max", 0.0, 0.0)},
     "em3d_paper": {"depth.normalized_error": ("max", 0.5, 0.0005), "depth.completeness": ("min", 0.0, 0.05),
                    "normals.mean_deg": ("max", 0.25, 1.0)},
     "dh_completed": {"depth.normalized_error": ("max", 0.5, 0.0005)},
@@ -103,7 +103,8 @@ def _margin(value: float, bound: str, rel: float, absolute: float) -> float:
 
 def propose_gates(summary: dict[str, Any]) -> str:
     """TOML gates for ``summary``'s suite from its measured values, with the margins of
-    :data:`GATED_METRICS` (``n_s_error`` stands for every scored object's ``objects.NAME.n_s_error``).
+    :data:`GATED_METRICS` (``n_s_error`` and ``n_s_wrong`` stand for every scored object's
+    ``objects.NAME.n_s_error`` / ``.n_s_wrong``).
 
     Used once to set the gates of a suite from a measurement; review the result before committing it,
     and never raise a threshold afterwards to make a regression pass.
@@ -117,8 +118,8 @@ def propose_gates(summary: dict[str, Any]) -> str:
                 continue
             rows = []
             for metric, (bound, rel, ab) in spec.items():
-                keys = ([k for k in flat if k.startswith("objects.") and k.endswith(".n_s_error")]
-                        if metric == "n_s_error" else [metric])
+                keys = ([k for k in flat if k.startswith("objects.") and k.endswith("." + metric)]
+                        if metric.startswith("n_s_") else [metric])
                 for k in keys:
                     v = flat.get(k)
                     if isinstance(v, (int, float)) and math.isfinite(v):

@@ -254,12 +254,13 @@ class Reconstruction:
     ns_min_chi2: float = 0.0             # improved: n_s counts as determined only if the relief fit's
                                          # chi-square rises by this 0.05 away, (0.05 / sigma)^2 (4 = 2 sigma;
                                          # 0 = off)
-    ns_max_sigma: float = 0.0            # improved: n_s counts as determined only if its 1-sigma uncertainty
+    ns_max_sigma: float = 0.015          # improved: n_s counts as determined only if its 1-sigma uncertainty
                                          # (surface_index.fit_relief_index: misfit curvature against the
                                          # cue's residual noise, plus the apex/limb split's disagreement) is
-                                         # at most this; 0.015 names a material within 0.03 at 2 sigma. 0 =
-                                         # off (the default: on, the quick suite's two gated n_s claims,
-                                         # sigma 0.27 and 1.4, become undetermined and their gates NaN)
+                                         # at most this: 0.015 names a material within 0.03 at 2 sigma; a
+                                         # segment too small for the relief fit (Eq. S22 fallback, no
+                                         # uncertainty) is then undetermined too. 0 = off (any fit off the
+                                         # search bounds is claimed)
     cue_sigma_rel: float = 0.005         # relative noise of one raw cue window (joint azimuth solve's prior)
     sign_smoothness: float = 1.0         # joint solve: smoothness of the azimuth sign field (x a pixel's data)
     convexity_weight: float = 0.0        # joint solve: convexity prior (azimuth toward rising DoLP), 0 = off

@@ -25,6 +25,9 @@ from em3d_core.io import read_exr, read_json
 ANGLE_THRESHOLDS_DEG = (11.25, 22.5, 30.0)
 #: pixels whose true zenith is below this carry no usable azimuth; the disambiguation score skips them
 MIN_AZIMUTH_ZENITH_DEG = 5.0
+#: |n_s - true index| above which a claimed index is a wrong material cue (the material table's
+#: default tolerance, Reconstruction.material_tolerance)
+WRONG_INDEX = 0.03
 #: the material name the simulator records for an inline (unnamed) material: no verdict for it
 INLINE_MATERIAL = "inline"
 _PURE = 1.0 - 1e-6
@@ -306,6 +309,10 @@ def object_metrics(recon: Recon, truth: Truth) -> list[dict[str, Any]]:
         good = np.isfinite(ns)
         row["n_s"] = float(np.sum(ns[good] * wts[good]) / np.sum(wts[good])) if good.any() else float("nan")
         row["n_s_error"] = abs(row["n_s"] - row["ior"]) if np.isfinite(row["n_s"]) else float("nan")
+        # a claimed index farther from the truth than a material's tolerance (a wrong material cue):
+        # 1, else 0 (no claim, or a close one); NaN for an object without a true index
+        row["n_s_wrong"] = (float(np.isfinite(row["n_s"]) and row["n_s_error"] > WRONG_INDEX)
+                            if np.isfinite(row["ior"]) else float("nan"))
         guesses = [s.get("material") or s.get("material_guess") for s in segs]
         guess = max(zip(wts, range(len(guesses)), guesses))[2] if guesses else None
         row["material_guess"] = guess
@@ -406,7 +413,7 @@ def flat_metrics(metrics: dict[str, Any]) -> dict[str, float]:
             flat[f"{group}.{k}"] = v
     flat["material_accuracy"] = metrics.get("material_accuracy", float("nan"))
     for o in metrics.get("objects", []):
-        for k in ("n_s", "n_s_error", "normalized_depth_error", "completeness"):
+        for k in ("n_s", "n_s_error", "n_s_wrong", "normalized_depth_error", "completeness"):
             flat[f"objects.{o['name']}.{k}"] = o.get(k, float("nan"))
     return flat
 

@@ -811,6 +811,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
                 wts = index_sensitivity(dolp[sel], cfg.initial_ns)
                 nk = fit_surface_index(dolp[sel], theta_diff[sel], weights=wts, ns_min=cfg.ns_min,
                                        ns_max=cfg.ns_max, method="bounded", xatol=1e-4)
+                if cfg.ns_max_sigma > 0:     # an index without an uncertainty cannot meet the bound on it
+                    unresolved.add(k)
             # an index on the search bounds means the cue's relief did not determine it: use and
             # report the assumed index (the paper's initial 1.5), flagged n_s_resolved = false
             if not np.isfinite(nk) or min(nk - cfg.ns_min, cfg.ns_max - nk) < 0.02:

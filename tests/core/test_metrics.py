@@ -234,3 +234,19 @@ def test_an_unresolved_index_is_no_estimate():
     rows = {o["name"]: o for o in score_arrays(Recon(z=t.z, labels=labels, segments=segs), t)["objects"]}
     assert np.isnan(rows["iron_box"]["n_s"]) and not rows["iron_box"]["n_s_resolved"]
     assert rows["plastic_box"]["n_s"] == pytest.approx(1.56) and rows["plastic_box"]["material_verdict"] == "correct"
+
+
+def test_a_wrong_index_is_flagged_and_declining_is_not():
+    """n_s_wrong: 1 for a claimed index off the truth by more than a material's tolerance (0.03), 0 for
+    a close claim or none at all."""
+    t = _two_object_truth()
+    labels = np.where(t.object_id >= 0, t.object_id + 1, 0)
+    ior = {o["name"]: float(o["ior"]) for o in t.objects}
+    for claim, resolved, wrong in ((ior["plastic_box"] + 0.2, True, 1.0), (ior["plastic_box"] + 0.01, True, 0.0),
+                                   (ior["plastic_box"] + 0.2, False, 0.0)):
+        segs = [{"label": 1, "n_s": 1.5, "n_s_resolved": False, "pixels": 360},
+                {"label": 2, "n_s": claim, "n_s_resolved": resolved, "pixels": 360}]
+        m = score_arrays(Recon(z=t.z, labels=labels, segments=segs), t)
+        rows = {o["name"]: o for o in m["objects"]}
+        assert rows["plastic_box"]["n_s_wrong"] == wrong and rows["iron_box"]["n_s_wrong"] == 0.0
+        assert flat_metrics(m)["objects.plastic_box.n_s_wrong"] == wrong
