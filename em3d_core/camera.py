@@ -247,6 +247,11 @@ class Reconstruction:
     # --- polarization (improved method)
     stokes_sigma_px: float = 1.0         # Gaussian smoothing of S1/S0, S2/S0 on the superpixel grid
     min_dolp: float = 0.005              # pixels with a lower DoLP carry no zenith information
+    zenith_debiased_dolp: bool = False   # improved: zeniths from the DoLP with its noise bias removed per
+                                         # segment (surface_index.debias_dolp). Paper suite: mean normal
+                                         # error lower on 37 of 39 runs (distance planes 14.6-21.8 -> 7.7-19.8
+                                         # deg); off by default: the quick 512 px sphere's azimuth gate
+                                         # (0.9688) reads 0.9658 (near-frontal pixels lose their azimuth)
     # --- integration (improved method)
     integration_downsample: int = 2      # solve grid = working grid / this
     joint_azimuth: bool = True           # improved: azimuth sign from the joint polarization/cue solve

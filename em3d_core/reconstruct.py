@@ -435,6 +435,41 @@ def _strips(r0: int, r1: int, rows: int = STRIP_ROWS):
     return ((a, min(a + rows, r1)) for a in range(r0, r1, rows))
 
 
+def _stokes_noise(seg: np.ndarray, dolp: np.ndarray, angle: np.ndarray, cfg: Reconstruction, b: int, *,
+                  block: int = 1) -> float:
+    """Noise per normalized Stokes component on segment ``seg`` (:func:`~em3d_core.surface_index.
+    stokes_noise_sigma`), from the central (at most 512 x 512) part of its box: enough samples.
+    ``angle``: the AoLP or the azimuth (the same ``cos 2a``, ``sin 2a`` up to sign)."""
+    from em3d_core.surface_index import stokes_noise_sigma
+
+    rows, cols = np.flatnonzero(seg.any(axis=1)), np.flatnonzero(seg.any(axis=0))
+    rc0, cc0 = (rows[0] + rows[-1]) // 2, (cols[0] + cols[-1]) // 2
+    box = (slice(max(rows[0], rc0 - 256), min(rows[-1] + 1, rc0 + 256)),
+           slice(max(cols[0], cc0 - 256), min(cols[-1] + 1, cc0 + 256)))
+    return stokes_noise_sigma(dolp[box] * np.cos(2 * angle[box]), dolp[box] * np.sin(2 * angle[box]), seg[box],
+                              smooth_px=cfg.stokes_sigma_px if b > 1 else 0.0, block=block)
+
+
+def _debiased_dolp(dolp: np.ndarray, aolp: np.ndarray, labels: np.ndarray, segments, cfg: Reconstruction,
+                   b: int) -> np.ndarray:
+    """The DoLP with its noise bias removed per segment (:func:`~em3d_core.surface_index.debias_dolp`,
+    3 x 3 mean of DoLP^2 within the segment): a frontal surface's DoLP is mostly noise, and read as
+    it is, its zenith comes out tens of degrees steep. Pixels outside the segments keep their DoLP."""
+    from em3d_core.surface_index import debias_dolp
+
+    out = np.array(dolp, dtype=np.float32, copy=True)
+    for k in segments:
+        seg = labels == k
+        rows, cols = np.flatnonzero(seg.any(axis=1)), np.flatnonzero(seg.any(axis=0))
+        if rows.size == 0:
+            continue
+        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        sigma = _stokes_noise(seg, dolp, aolp, cfg, b)
+        sb = seg[box]
+        out[box][sb] = debias_dolp(dolp[box], sigma, mask=sb, size=3)[sb]
+    return out
+
+
 def _zenith_into(theta: np.ndarray, dolp: np.ndarray, n_s: float, mask: np.ndarray | None = None) -> None:
     """``theta[mask] = zenith_from_dolp_diffuse(clip(dolp, 0, 1), n_s)[mask]`` (all pixels without
     ``mask``), strip by strip (the same values)."""
@@ -794,6 +829,9 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     relief = dict(zip(fitted, _map_parallel(
         lambda k: _relief_index(k, labels, dolp, phi, cue, camera, b, cfg,
                                 hypotheses=HYPOTHESES[:1] if k in joint else HYPOTHESES), fitted)))
+    # improved, optionally: the zeniths from the noise-debiased DoLP (the relief fit reads it so)
+    dolp_z = (_debiased_dolp(dolp, aolp, labels, list(families), cfg, b)
+              if improved and cfg.zenith_debiased_dolp else dolp)
     for k in range(1, n_seg + 1):
         seg = labels == k
         if k not in families:
@@ -824,7 +862,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         if not np.isfinite(nk):
             nk = cfg.initial_ns
         ns[k] = cfg.initial_ns if k in unresolved else nk
-        _zenith_into(theta, dolp, cfg.initial_ns if k in unresolved else nk, seg)
+        _zenith_into(theta, dolp_z, cfg.initial_ns if k in unresolved else nk, seg)
     normals = _normals_about_rays(theta, phi, rays)
     have = np.isfinite(theta) & np.isfinite(phi)
     if not have.all():
@@ -1172,13 +1210,7 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     seg_s, (qs, us, cx, cy) = _seg_means(
         seg, d, lambda bx: (dolp[bx] * np.cos(2 * phi[bx]), dolp[bx] * np.sin(2 * phi[bx])) + _cos_sin32(phi[bx]))
     seg_s = seg_s > 0.99
-    rows, cols = np.flatnonzero(seg.any(axis=1)), np.flatnonzero(seg.any(axis=0))
-    # the noise from the central (at most 512 x 512) part of the segment's box: enough samples
-    rc0, cc0 = (rows[0] + rows[-1]) // 2, (cols[0] + cols[-1]) // 2
-    box = (slice(max(rows[0], rc0 - 256), min(rows[-1] + 1, rc0 + 256)),
-           slice(max(cols[0], cc0 - 256), min(cols[-1] + 1, cc0 + 256)))
-    noise = stokes_noise_sigma(dolp[box] * np.cos(2 * phi[box]), dolp[box] * np.sin(2 * phi[box]), seg[box],
-                               smooth_px=cfg.stokes_sigma_px if b > 1 else 0.0, block=d)
+    noise = _stokes_noise(seg, dolp, phi, cfg, b, block=d)
     dolp_s = debias_dolp(np.hypot(qs, us), noise, mask=seg_s, size=3)
     phi_s = np.arctan2(cy, cx)
     seg_s &= np.isfinite(dolp_s) & np.isfinite(phi_s)

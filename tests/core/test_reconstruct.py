@@ -214,3 +214,24 @@ def test_simulated_scene_normalized_depth_error_below_half_percent(simulated, sc
     m = score(d / method, d / "sim")
     assert m["depth"]["completeness"] > 0.95
     assert m["depth"]["normalized_error"] < 0.005, m["depth"]
+
+
+@pytest.mark.parametrize("tilt_deg", [2.0, 20.0])
+def test_debiased_dolp_brings_zeniths_to_the_truth(tilt_deg):
+    """A plane's DoLP at a small zenith is mostly sensor noise, biased up; the improved method's
+    zenith_debiased_dolp removes the bias (E[DoLP^2] = DoLP^2 + 2 sigma^2) and moves the mean zenith
+    toward the truth."""
+    import dataclasses
+
+    cam = synthetic_camera((256, 256))
+    sc = plane_scene(cam, z0_m=0.8, tilt_rad=np.radians(tilt_deg), n_s=1.5, rng=np.random.default_rng(5))
+    on = dataclasses.replace(cam, reconstruction=dataclasses.replace(cam.reconstruction, zenith_debiased_dolp=True))
+    plain = reconstruct(sc["raw"], cam, method="improved")
+    debiased = reconstruct(sc["raw"], on, method="improved")
+    inner = np.zeros(plain.maps["theta"].shape, bool)
+    inner[16:-16, 16:-16] = True
+    err_plain = np.nanmean(np.degrees(plain.maps["theta"][inner])) - tilt_deg
+    err_deb = np.nanmean(np.degrees(debiased.maps["theta"][inner])) - tilt_deg
+    # measured: 2 deg plane 27.7 -> 14.5 deg, 20 deg plane 28.5 -> 16.3 deg (peak 3000 counts)
+    assert err_plain > 5.0
+    assert abs(err_deb) < 0.6 * err_plain
