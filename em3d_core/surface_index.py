@@ -409,20 +409,26 @@ def polarization_relief(dolp: np.ndarray, phi: np.ndarray, mask: np.ndarray, x: 
     dolp = np.asarray(dolp, float)
     system = PoissonSystem(mask, weights=weights)
     _, (iy, ix) = ndimage.distance_transform_edt(~mask, return_indices=True)
-    zero = np.zeros(dolp.shape)
-    e1 = normals_from_angles(zero + np.pi / 2, zero, view_dirs=rays)
-    e2 = normals_from_angles(zero + np.pi / 2, zero + np.pi / 2, view_dirs=rays)
-    e3 = normals_from_angles(zero, zero, view_dirs=rays)
+    # the integration reads the gradients on the solved cells only: the normals are evaluated there
+    m = system.mask
+    rays_m = rays[m]
+    zero = np.zeros(rays_m.shape[0])
+    e1 = normals_from_angles(zero + np.pi / 2, zero, view_dirs=rays_m)
+    e2 = normals_from_angles(zero + np.pi / 2, zero + np.pi / 2, view_dirs=rays_m)
+    e3 = normals_from_angles(zero, zero, view_dirs=rays_m)
+    dolp_m, phi_m, x_m, y_m = dolp[m], phi[m], x[m], y[m]
 
     def make(shift: float) -> Callable[[float], np.ndarray]:
-        a_vec = np.cos(phi + shift)[..., None] * e1 + np.sin(phi + shift)[..., None] * e2
+        a_vec = np.cos(phi_m + shift)[:, None] * e1 + np.sin(phi_m + shift)[:, None] * e2
         memo: dict[float, np.ndarray] = {}
 
         def relief(n: float) -> np.ndarray:
             key = float(n)
             if key not in memo:
-                theta = zenith_from_dolp_diffuse(dolp, n)[..., None]
-                p, q = log_depth_gradients(np.sin(theta) * a_vec + np.cos(theta) * e3, x, y, focal_px)
+                theta = zenith_from_dolp_diffuse(dolp_m, n)[:, None]
+                pm, qm = log_depth_gradients(np.sin(theta) * a_vec + np.cos(theta) * e3, x_m, y_m, focal_px)
+                p, q = np.zeros(m.shape), np.zeros(m.shape)
+                p[m], q[m] = pm, qm
                 memo[key] = average @ system.solve(p, q)[iy, ix].ravel()
             return memo[key]
         return relief
