@@ -1207,8 +1207,12 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     d = max(int(cfg.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / RELIEF_MAX_CELLS))))
     # normalized Stokes (q, u) averaged before the magnitude, then debiased for noise (the magnitude of
     # noisy components is biased up: a frontal apex would look 20-30 deg steep)
-    seg_s, (qs, us, cx, cy) = _seg_means(
-        seg, d, lambda bx: (dolp[bx] * np.cos(2 * phi[bx]), dolp[bx] * np.sin(2 * phi[bx])) + _cos_sin32(phi[bx]))
+    def stokes_and_direction(bx):
+        c2, s2 = _cos_sin32(2 * phi[bx])
+        d32 = np.asarray(dolp[bx], dtype=np.float32)
+        return (d32 * c2, d32 * s2) + _cos_sin32(phi[bx])
+
+    seg_s, (qs, us, cx, cy) = _seg_means(seg, d, stokes_and_direction)
     seg_s = seg_s > 0.99
     noise = _stokes_noise(seg, dolp, phi, cfg, b, block=d)
     dolp_s = debias_dolp(np.hypot(qs, us), noise, mask=seg_s, size=3)
