@@ -77,14 +77,13 @@ from em3d_core.depth_cue import DepthCue, diffraction_depth, s0_sliding_sum
 from em3d_core.disambiguation import (choose_family, depth_normals, reference_angles, reference_vector,
                                       resolve_azimuth, wrap_angle)
 from em3d_core.errors import InputError
-from em3d_core.integration import (PoissonSystem, frankot_chellappa, log_depth_gradients, poisson_integrate,
-                                   slope_gradients)
+from em3d_core.integration import frankot_chellappa, log_depth_gradients, poisson_integrate, slope_gradients
 from em3d_core.material_id import identify_material, load_materials
 from em3d_core.mosaic import split_mosaic
 from em3d_core.polarimetry import check_raw, dark_level, polarimetry
 from em3d_core.segmentation import (depth_clusters, segment, segments_from_mask, upsample_nearest,
                                     watershed_segments)
-from em3d_core.sfp import normals_from_angles, zenith_from_dolp_diffuse
+from em3d_core.sfp import zenith_from_dolp_diffuse
 from em3d_core.surface_index import fit_surface_index, index_sensitivity
 
 __all__ = ["SegmentResult", "ReconstructionResult", "reconstruct", "save_result", "check_frame", "STAGES"]
@@ -1196,7 +1195,7 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     ``ns_min_chi2`` > 0, a chi-square rise ``(0.05 / sigma)^2`` of at least that), and that sigma.
     """
     from em3d_core.surface_index import (debias_dolp, fit_relief_index, polarization_relief, relief_misfit,
-                                         stokes_noise_sigma, window_average_matrix, window_correlation)
+                                         window_average_matrix, window_correlation)
 
     nan = (float("nan"), 0.0, "diffuse", float("nan"), False, float("inf"))
     seg = (labels == k) & np.isfinite(phi) & np.isfinite(dolp)
