@@ -64,7 +64,13 @@ def reconstruct(raw: Path, camera_path: Path, out_dir: Path, mask_path: Path | N
                           extra={"inputs": {"raw": str(raw), "camera": str(camera_path),
                                             "mask": str(mask_path) if mask_path else None}})
     for s in summary["segments"]:
-        click.echo(f"segment {s['label']}: n_s = {s['n_s']:.3f} ({s['material']}), {s['pixels']} px, "
+        sigma = s.get("n_s_sigma")
+        sig = f"{sigma:.3f}" if isinstance(sigma, (int, float)) and np.isfinite(sigma) else None
+        if s.get("n_s_resolved", True):
+            index = f"n_s = {s['n_s']:.3f}" + (f" +- {sig}" if sig else "")
+        else:
+            index = "n_s undetermined" + (f" (sigma {sig})" if sig else "") + f", assumed {s['n_s']:.3f}"
+        click.echo(f"segment {s['label']}: {index} ({s['material']}), {s['pixels']} px, "
                    f"mean depth {s['mean_depth_m']:.4f} m")
     click.echo(f"DCD {summary['dcd']}, raw-depth coverage {summary['raw_depth_coverage']:.2f}, "
                f"total {summary['timings_s']['total']:.2f} s -> {out_dir}")
