@@ -235,3 +235,26 @@ def test_debiased_dolp_brings_zeniths_to_the_truth(tilt_deg):
     # measured: 2 deg plane 27.7 -> 14.5 deg, 20 deg plane 28.5 -> 16.3 deg (peak 3000 counts)
     assert err_plain > 5.0
     assert abs(err_deb) < 0.6 * err_plain
+
+
+@pytest.mark.parametrize("contrast", [0.3, 0.05])
+def test_pooled_cue_level_keeps_the_shape_and_sets_a_closer_level(contrast):
+    """cue_level_pooled: the segment's level from the pooled-spectra cue (median log ratio to the
+    surface); the shape is the integration's. On a 30 deg textured plane at 0.8 m (measured: error
+    0.116 -> 0.047 % at contrast 0.3, 0.163 -> 0.059 % at 0.05) the level moves toward the truth and
+    the relative depth does not change."""
+    import dataclasses
+
+    cam = synthetic_camera((384, 384))
+    sc = plane_scene(cam, z0_m=0.8, tilt_rad=np.radians(30), n_s=1.55, rng=np.random.default_rng(3),
+                     contrast=contrast)
+    on = dataclasses.replace(cam, reconstruction=dataclasses.replace(cam.reconstruction, cue_level_pooled=True))
+    plain = reconstruct(sc["raw"], cam, method="improved")
+    pooled = reconstruct(sc["raw"], on, method="improved")
+    zt = _on_grid(sc["z"], plain.binning)
+    ok = np.isfinite(plain.depth) & np.isfinite(pooled.depth)
+    ratio = pooled.depth[ok] / plain.depth[ok]
+    assert np.ptp(ratio) < 1e-9                          # one scale per segment: the shape is kept
+    bias_plain = abs(np.mean(plain.depth[ok] - zt[ok]))
+    bias_pooled = abs(np.mean(pooled.depth[ok] - zt[ok]))
+    assert bias_pooled < bias_plain and bias_pooled / np.mean(zt[ok]) < 0.001
