@@ -40,8 +40,6 @@ measured samples stay at their true pixel positions, unchanged.
 """
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
 import numpy as np
@@ -260,18 +258,15 @@ def newton(raw: np.ndarray, mosaic: Mosaic) -> np.ndarray:
 
 
 def run_strips(work: Callable[[int], None], starts: range) -> None:
-    """Call ``work(start)`` for every strip start, on up to 4 threads (numpy releases the GIL).
+    """Call ``work(start)`` for every strip start, on up to 4 threads (numpy releases the GIL;
+    :func:`em3d_core.runtime.map_parallel`, bounded by ``EM3D_THREADS`` too).
 
     ``work`` must write disjoint parts of its output, so that the result is independent of the
     number of threads.
     """
-    workers = min(4, os.cpu_count() or 1, len(starts))
-    if workers > 1:
-        with ThreadPoolExecutor(workers) as pool:
-            list(pool.map(work, starts))
-    else:
-        for start in starts:
-            work(start)
+    from em3d_core.runtime import map_parallel, max_threads
+
+    map_parallel(work, starts, threads=min(4, max_threads()))
 
 
 def _newton_estimates(img: np.ndarray, eps: float) -> tuple[np.ndarray, ...]:

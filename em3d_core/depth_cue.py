@@ -15,7 +15,6 @@ Coordinates: pixel (row v, col u) of the frame (the camera window), centres in p
 """
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -260,15 +259,8 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
 
         # chunks on parallel threads, one FFT thread each: numpy and the FFTs release the GIL, so the
         # whole per-window pipeline runs on every core (not only the transforms)
-        from em3d_core.runtime import max_threads
-        starts = range(0, gv, rows)
-        threads = min(max_threads() if workers is None or workers < 0 else max(1, workers), len(starts))
-        if threads > 1:
-            with ThreadPoolExecutor(threads) as ex:
-                list(ex.map(chunk, starts))
-        else:
-            for a in starts:
-                chunk(a)
+        from em3d_core.runtime import map_parallel
+        map_parallel(chunk, range(0, gv, rows), threads=None if workers is None or workers < 0 else workers)
     raw_depth = depth_from_angle(ang, cal).reshape(gv, gu) if n else np.zeros((gv, gu))
     conf = conf.reshape(gv, gu)
     if n:

@@ -62,7 +62,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -1128,21 +1127,14 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
 
 
 def _map_parallel(fn, items: list, *, call: bool = False) -> list:
-    """``[fn(x) for x in items]`` (``fn(x())`` with ``call``), on one thread per core when there are
-    several items.
+    """:func:`em3d_core.runtime.map_parallel` of ``fn`` (of ``fn(x())`` with ``call``) over ``items``.
 
-    For independent pieces of work that spend their time in numpy, scipy.ndimage and SuperLU, which
-    release the GIL: per-segment solves (each writes only its own pixels), separate image filters.
-    The results are those of the serial loop.
+    For per-segment solves (each writes only its own pixels) and separate image filters; the results
+    are those of the serial loop.
     """
-    from em3d_core.runtime import max_threads
+    from em3d_core.runtime import map_parallel
 
-    run = (lambda x: fn(x())) if call else fn
-    threads = min(max_threads(), len(items))
-    if threads <= 1:
-        return [run(x) for x in items]
-    with ThreadPoolExecutor(threads) as pool:
-        return list(pool.map(run, items))
+    return map_parallel((lambda x: fn(x())) if call else fn, items)
 
 
 def _wrap_shifted(a: np.ndarray) -> np.ndarray:

@@ -14,8 +14,10 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Callable, Iterable
 
-__all__ = ["retain_freed_memory", "max_threads"]
+__all__ = ["retain_freed_memory", "max_threads", "map_parallel"]
 
 
 def max_threads() -> int:
@@ -32,6 +34,22 @@ def max_threads() -> int:
         except ValueError:
             pass
     return max(1, os.cpu_count() or 1)
+
+
+def map_parallel(fn: Callable[[Any], Any], items: Iterable[Any], *, threads: int | None = None) -> list:
+    """``[fn(x) for x in items]``, on up to ``threads`` threads (default :func:`max_threads`).
+
+    For independent pieces of work that spend their time in numpy, scipy and the FFTs, which release
+    the GIL (window batches, row strips, per-segment solves, separate filters). Each piece must write
+    only its own part of any shared output, so that the results are those of the serial loop.
+    """
+    items = list(items)
+    n = min(max_threads() if threads is None else max(1, int(threads)), len(items))
+    if n <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(n) as pool:
+        return list(pool.map(fn, items))
+
 
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
 

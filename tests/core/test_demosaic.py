@@ -147,5 +147,5 @@ def test_newton_strips_equal_whole_frame(rng, monkeypatch):
     whole = dm.newton(raw, IMX)
     monkeypatch.setattr(dm, "_STRIP_ROWS", 8)
     np.testing.assert_array_equal(dm.newton(raw, IMX), whole)
-    monkeypatch.setattr(dm.os, "cpu_count", lambda: 1)
+    monkeypatch.setenv("EM3D_THREADS", "1")          # serial strips
     np.testing.assert_array_equal(dm.newton(raw, IMX), whole)
