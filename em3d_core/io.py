@@ -59,27 +59,29 @@ def write_json(path: str | Path, data: Any) -> None:
         tmp.write_text(text)
 
 
-def read_json(path: str | Path) -> Any:
+def _read_parsed(path: str | Path, parse, error: type[Exception], describe) -> Any:
+    """``parse(text of path)``; a missing file, or ``error`` from the parser, raises InputError naming
+    the file (``describe(exc)`` says what is wrong)."""
     path = Path(path)
     if not path.is_file():
         raise InputError("no such file", path=path)
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(f"not valid JSON ({exc.msg}, line {exc.lineno})", path=path) from None
+        return parse(path.read_text())
+    except error as exc:
+        raise InputError(describe(exc), path=path) from None
+
+
+def read_json(path: str | Path) -> Any:
+    """Parse a JSON file; a missing or malformed file raises InputError naming it."""
+    return _read_parsed(path, json.loads, json.JSONDecodeError,
+                        lambda exc: f"not valid JSON ({exc.msg}, line {exc.lineno})")
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
     """Parse a TOML file; a missing or malformed file raises InputError naming it."""
     import tomllib
 
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("no such file", path=path)
-    try:
-        return tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"not valid TOML ({exc})", path=path) from None
+    return _read_parsed(path, tomllib.loads, tomllib.TOMLDecodeError, lambda exc: f"not valid TOML ({exc})")
 
 
 def _jsonable(x: Any) -> Any:
