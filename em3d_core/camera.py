@@ -235,6 +235,10 @@ class Reconstruction:
                                          # simulated planes: >2 % errors in 3.6 % of the windows kept, 62 %
                                          # of those below 0.3)
     min_texture_snr: float = 0.5         # texture/noise variance ratio below which a window is a void
+    cue_rescue_floor: float = 0.15       # improved: in a segment where < 40 % of the textured windows pass
+                                         # the threshold, windows of at least this confidence that agree
+                                         # (2 %) with a neighbour count too (0 = off, the paper). Paper suite:
+                                         # median depth error 0.56 -> 0.49 %, cylinder 0.58 -> 0.24 %
     cue_level_pooled: bool = False       # improved: each segment's absolute level from a second cue whose
                                          # windows' power spectra are pooled with their 3x3 neighbours'
                                          # (Bartlett; the paper: each window alone). Cylinder at 0.6 m: valid
@@ -296,6 +300,8 @@ class Reconstruction:
             raise InputError("must exceed ring_min_factor", field=f"{where}.ring_max_factor")
         if self.confidence_threshold >= 1:
             raise InputError("must be below 1", field=f"{where}.confidence_threshold")
+        if not 0 <= self.cue_rescue_floor < self.confidence_threshold:
+            raise InputError("must be in [0, confidence_threshold)", field=f"{where}.cue_rescue_floor")
 
 
 @dataclass(frozen=True)

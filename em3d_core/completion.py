@@ -107,6 +107,44 @@ def reject_far_from_median(values: np.ndarray, *, rel_floor: float, k: float = 4
     return np.where(far & (support < min_support), np.nan, z)
 
 
+def rescue_agreeing(raw_depth: np.ndarray, confidence: np.ndarray, usable: np.ndarray, *, threshold: float,
+                    floor: float, rel_agree: float = 0.02) -> np.ndarray:
+    """Cue windows above ``threshold``, plus those between ``floor`` and it that a neighbour confirms.
+
+    A wrong cepstrum peak lands at a random depth; two neighbouring windows (which overlap by half)
+    whose peaks agree within ``rel_agree`` are the DH pair of one surface, even where the texture is
+    too faint for either peak to stand out alone. A window of confidence ``floor <= c < threshold`` is
+    kept when its 8-neighbours of confidence ``>= floor`` within ``rel_agree`` of its depth add up,
+    with it, to ``threshold``.
+
+    Parameters
+    ----------
+    raw_depth, confidence : (gv, gu) the cue's depth of every window (m; NaN outside the calibrated
+        span) and its confidence.
+    usable : (gv, gu) bool, windows with texture above the noise (the others are voids regardless).
+    threshold, floor : confidences; ``rel_agree`` : relative depth difference of agreeing windows.
+
+    Returns
+    -------
+    (gv, gu) depths (m), NaN in voids.
+    """
+    z = np.where(usable & (confidence >= floor) & np.isfinite(raw_depth), raw_depth, np.nan)
+    c = np.where(np.isfinite(z), confidence, 0.0)
+    h, w = z.shape
+    zp = np.pad(z, 1, mode="constant", constant_values=np.nan)
+    cp = np.pad(c, 1, mode="constant", constant_values=0.0)
+    agree = np.zeros(z.shape)
+    with np.errstate(invalid="ignore"):
+        for dv in (0, 1, 2):
+            for du in (0, 1, 2):
+                if dv == du == 1:
+                    continue
+                near = np.abs(zp[dv:dv + h, du:du + w] - z) <= rel_agree * np.abs(z)
+                agree += np.where(near, cp[dv:dv + h, du:du + w], 0.0)
+    keep = np.isfinite(z) & ((c >= threshold) | ((agree > 0) & (c + agree >= threshold)))
+    return np.where(keep, raw_depth, np.nan)
+
+
 def _nanmedian0(stack: np.ndarray) -> np.ndarray:
     """``np.nanmedian(stack, axis=0)`` (NaN where a column has no finite value), without its
     all-NaN warning: ``warnings.catch_warnings`` is not thread-safe, and segments are solved on

@@ -747,6 +747,10 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     if mask is None:
         labels = _merge_segments_without_cue(labels, cue, b)
     n_seg = int(labels.max())
+    # each segment's cue cells: windows centred in it
+    regions = [_cell_fractions(labels == k, cue, b, 0.25) > 0.5 for k in range(1, n_seg + 1)]
+    if improved and cfg.cue_rescue_floor > 0:
+        cue = _rescue_sparse_segments(cue, regions, cfg)
     lap("continuity")
 
     # 4 ---------------------------------------------------------------- completion per segment
@@ -754,7 +758,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     seg_windows: dict[int, int] = {}
     for k in range(1, n_seg + 1):
         seg = labels == k
-        region_cells = _cell_fractions(seg, cue, b, 0.25) > 0.5          # window centre in the segment
+        region_cells = regions[k - 1]
         vals = cue.depth_m.copy()
         if improved:
             inside = _inside_cells(seg, cue, b)             # whole window on the object
@@ -1250,6 +1254,34 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
                            sigma_max=cfg.ns_max_sigma if cfg.ns_max_sigma > 0 else float("inf"))
     determined = fit.determined and (cfg.ns_min_chi2 <= 0 or (0.05 / fit.sigma) ** 2 >= cfg.ns_min_chi2)
     return fit.n_s, best[1], best[2], margin, determined, fit.sigma
+
+
+#: improved cue rescue (:func:`_rescue_sparse_segments`): agreeing windows differ by at most this
+#: (relative), and the rescue runs only where fewer than this share of the textured windows pass
+RESCUE_AGREE_REL = 0.02
+RESCUE_BELOW_SHARE = 0.4
+
+
+def _rescue_sparse_segments(cue: DepthCue, regions: list[np.ndarray], cfg: Reconstruction) -> DepthCue:
+    """The cue with, in every texture-starved segment, the windows that a neighbour confirms.
+
+    A segment (``regions``: its cue cells) is texture-starved when fewer than
+    :data:`RESCUE_BELOW_SHARE` of its textured windows pass the confidence threshold; there the one
+    or two windows that pass are as likely a wrong cepstrum peak as the surface (a cardboard corner
+    at 0.6 m: two windows pass, at 1.15 and 0.94 m, while five below the threshold agree on 0.60 m),
+    and :func:`em3d_core.completion.rescue_agreeing` adds the windows of confidence
+    ``>= cue_rescue_floor`` that agree with a neighbour. Elsewhere the threshold alone decides.
+    """
+    from em3d_core.completion import rescue_agreeing
+
+    usable = (cue.texture_snr >= cfg.min_texture_snr) & np.isfinite(cue.raw_depth_m)
+    rescued = rescue_agreeing(cue.raw_depth_m, cue.confidence, usable, threshold=cfg.confidence_threshold,
+                              floor=cfg.cue_rescue_floor, rel_agree=RESCUE_AGREE_REL)
+    depth = cue.depth_m.copy()
+    for region in regions:
+        if np.sum(region & cue.valid) < RESCUE_BELOW_SHARE * np.sum(region & usable):
+            depth[region] = rescued[region]
+    return dataclasses.replace(cue, depth_m=depth)
 
 
 def _relevel(depth: np.ndarray, labels: np.ndarray, cue: DepthCue, b: int, cfg: Reconstruction) -> np.ndarray:

@@ -28,6 +28,7 @@ def test_toml_round_trip(tmp_path):
     (lambda d: d["optics"].__setitem__("focal_lenght_m", 0.03), "optics.focal_lenght_m"),
     (lambda d: d["optics"].__setitem__("focal_length_m", "35mm"), "optics.focal_length_m"),
     (lambda d: d["illumination"].__setitem__("center_wavelength_m", 800.0), "illumination.center_wavelength_m"),
+    (lambda d: d["reconstruction"].__setitem__("cue_rescue_floor", 0.5), "reconstruction.cue_rescue_floor"),
 ])
 def test_bad_fields_name_file_and_field(tmp_path, mutate, field):
     d = camera_to_dict(preset_camera("em3d-prototype"))

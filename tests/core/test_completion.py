@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from em3d_core.completion import complete_depth, fill_voids, reject_far_from_median, reject_outliers
+from em3d_core.completion import complete_depth, fill_voids, reject_far_from_median, reject_outliers, rescue_agreeing
 
 
 def test_fill_voids_interpolates_a_ramp_and_stays_in_region(rng):
@@ -58,3 +58,28 @@ def test_nanmedian_without_warnings_equals_numpy(rng):
         warnings.simplefilter("ignore", RuntimeWarning)
         ref = np.nanmedian(a, axis=0)
     np.testing.assert_array_equal(_nanmedian0(a), ref)
+
+
+def test_rescue_keeps_faint_windows_that_agree_and_only_those():
+    """A plane at 0.6 m seen by windows of low confidence: two neighbours within 2 % add up past the
+    threshold and both count; a faint window whose neighbours disagree, one whose only agreeing
+    neighbour is below the floor, and an untextured one stay voids; above the threshold nothing changes."""
+    z = np.full((5, 6), 0.6)
+    conf = np.full((5, 6), 0.05)                 # below the floor: votes for nobody
+    usable = np.ones((5, 6), bool)
+    conf[1, 1], conf[1, 2] = 0.2, 0.2            # an agreeing pair: 0.2 + 0.2 >= 0.35
+    z[1, 2] = 0.606                              # 1 % apart
+    conf[3, 4] = 0.3                             # faint, its neighbours below the floor
+    conf[3, 1] = 0.25                            # faint, next to a window 5 % off
+    conf[4, 1], z[4, 1] = 0.25, 0.63
+    conf[0, 5] = 0.6                             # confident: kept as the threshold keeps it
+    z[0, 5] = 1.2                                # (wrong, but rejecting it is not this step's job)
+    conf[2, 4], usable[2, 4] = 0.3, False        # agrees with (3, 4) but has no texture
+    out = rescue_agreeing(z, conf, usable, threshold=0.35, floor=0.15, rel_agree=0.02)
+    kept = np.isfinite(out)
+    assert kept[1, 1] and kept[1, 2] and kept[0, 5]
+    assert kept.sum() == 3
+    assert out[1, 2] == 0.606 and out[0, 5] == 1.2
+    # without a floor below the threshold nothing is rescued
+    same = rescue_agreeing(z, conf, usable, threshold=0.35, floor=0.35)
+    assert np.isfinite(same).sum() == 1

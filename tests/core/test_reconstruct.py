@@ -258,3 +258,31 @@ def test_pooled_cue_level_keeps_the_shape_and_sets_a_closer_level(contrast):
     bias_plain = abs(np.mean(plain.depth[ok] - zt[ok]))
     bias_pooled = abs(np.mean(pooled.depth[ok] - zt[ok]))
     assert bias_pooled < bias_plain and bias_pooled / np.mean(zt[ok]) < 0.001
+
+
+@pytest.mark.parametrize("seed", [2, 4])
+def test_cue_rescue_adds_agreeing_windows_on_a_faint_plane(seed):
+    """A 20 deg plane at 0.8 m with faint texture (contrast 0.035) where fewer than 40 % of the
+    textured windows pass the threshold: the improved method's rescue (cue_rescue_floor) adds the
+    windows that agree with a neighbour; every one is within 2 % of the truth and the depth error
+    drops (measured: 0.368 -> 0.183 % and 0.327 -> 0.031 %)."""
+    import dataclasses
+
+    cam = synthetic_camera((384, 384))
+    sc = plane_scene(cam, z0_m=0.8, tilt_rad=np.radians(20), rng=np.random.default_rng(seed), contrast=0.035)
+    off = dataclasses.replace(cam, reconstruction=dataclasses.replace(cam.reconstruction, cue_rescue_floor=0.0))
+    plain = reconstruct(sc["raw"], off, method="improved")
+    rescued = reconstruct(sc["raw"], cam, method="improved")
+    new = rescued.cue.valid & ~plain.cue.valid
+    assert new.sum() >= 5 and not (plain.cue.valid & ~rescued.cue.valid).any()
+    cv = np.clip(np.rint(rescued.cue.centres_v).astype(int), 0, 383)
+    cu = np.clip(np.rint(rescued.cue.centres_u).astype(int), 0, 383)
+    z_centre = sc["z"][np.ix_(cv, cu)]
+    assert np.all(np.abs(rescued.cue.depth_m[new] / z_centre[new] - 1) < 0.02)
+    zt = _on_grid(sc["z"], plain.binning)
+
+    def err(r):
+        ok = np.isfinite(r.depth)
+        return np.mean(np.abs(r.depth[ok] - zt[ok])) / np.mean(zt[ok])
+
+    assert err(rescued) < err(plain)
