@@ -109,3 +109,26 @@ def test_pooling_in_batches_equals_pooling_the_whole_grid(rng, monkeypatch):
     rows = dc.diffraction_depth(s0, cam, pool=True)
     np.testing.assert_array_equal(whole.angle_rad, rows.angle_rad)
     np.testing.assert_array_equal(whole.confidence, rows.confidence)
+
+
+@pytest.mark.parametrize("z", [0.5, 0.8, 1.25, 1.4,
+                               pytest.param(1.8, marks=pytest.mark.xfail(strict=True, reason=(
+                                   "DOE PSF at 1.8 m: the cepstrum's lobe axis departs from the centroid "
+                                   "calibration by 0.5-2.5 % (python -m benchmark.cue_confidence)")))])
+def test_textured_plane_through_the_doe_psf_within_half_percent(psf_stack, z):
+    """The same check through the em3d-prototype DOE's simulated PSF (not the two-lobe model) and its
+    shipped calibration: the raw cepstrum depth of a textured plane within 0.5 % (measured, seeds 0-2:
+    |median error| <= 0.39 % over 0.5-1.4 m; 0.15-0.66 % at 1.8 m)."""
+    import dataclasses
+
+    from em3d_core.camera import preset_camera
+
+    cam0 = preset_camera("em3d-prototype")
+    cam = dataclasses.replace(cam0, sensor=dataclasses.replace(cam0.sensor, roi=(968, 768, 512, 512)))
+    rng = np.random.default_rng(0)
+    s0 = _fftconv(texture(rng, (512, 512), contrast=0.3), psf_stack.kernel_at(z))
+    raw = raw_from_stokes(np.stack([s0, 0.02 * s0, 0.0 * s0]), cam, rng=rng)
+    cue = diffraction_depth(s0_sliding_sum(raw), cam)
+    inner = cue.depth_m[1:-1, 1:-1]
+    assert np.isfinite(inner).mean() > 0.2
+    assert abs(np.nanmedian(inner) / z - 1) < 0.005
