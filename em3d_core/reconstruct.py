@@ -35,7 +35,8 @@ Stages (names as in :attr:`ReconstructionResult.timings_s`):
    compared with the raw cue depths (values, not their noisy local slopes); without the joint solve,
    four azimuth hypotheses (as chosen, flipped, specular +-90 deg) are tried and replace the step-5
    choice only when clearly better. The comparison is at the cue's scale
-   (:func:`em3d_core.surface_index.fit_relief_index`: squared-Hann window averages of the relief,
+   (:func:`em3d_core.surface_index.fit_relief_index`: squared-Hann window averages of the relief
+   weighted by the texture energy ~S0^2,
    noise-debiased DoLP, the PSF-blurred limb band left out, outlier windows dropped) and gives the
    index's uncertainty ``n_s_sigma``. An index the misfit does not pin (on the search bounds, too
    many outlier windows, apex and limb windows inconsistent, or, with ``ns_max_sigma`` > 0, a sigma
@@ -825,7 +826,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     # the relief fits of the segments are independent (each reads only its own pixels): in parallel
     fitted = [k for k in range(1, n_seg + 1) if k in families] if improved else []
     relief = dict(zip(fitted, _map_parallel(
-        lambda k: _relief_index(k, labels, dolp, phi, cue, camera, b, cfg,
+        lambda k: _relief_index(k, labels, dolp, phi, cue, camera, b, cfg, s0=s0,
                                 hypotheses=HYPOTHESES[:1] if k in joint else HYPOTHESES), fitted)))
     # improved, optionally: the zeniths from the noise-debiased DoLP (the relief fit reads it so)
     dolp_z = (_debiased_dolp(dolp, aolp, labels, list(families), cfg, b)
@@ -1166,8 +1167,8 @@ HYPOTHESES = ((0.0, "diffuse"), (np.pi, "diffuse"), (np.pi / 2, "specular"), (-n
 
 
 def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray, cue: DepthCue,
-                  camera: Camera, b: int, cfg: Reconstruction, *, hypotheses=HYPOTHESES
-                  ) -> tuple[float, float, str, float, bool, float]:
+                  camera: Camera, b: int, cfg: Reconstruction, *, hypotheses=HYPOTHESES,
+                  s0: np.ndarray | None = None) -> tuple[float, float, str, float, bool, float]:
     """n_s of segment k by matching the integrated polarization relief to the raw cue depth.
 
     The relaxed azimuth field is consistent but its global sense (and the polarization family) can
@@ -1177,7 +1178,9 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     their local derivatives. The index is then fitted by :func:`em3d_core.surface_index.fit_relief_index`
     at the cue's own scale: noise-debiased DoLP, the limb band the PSF blurs (half the lobe
     separation) left out of the integration, the relief averaged over each cue window as the
-    cepstrum weighs it, outlier windows dropped.
+    cepstrum weighs it (the squared Hann window times, with ``s0`` -- the working grid's S0 -- the
+    texture energy, ~S0^2: a window across a shading gradient reads the depth of its brighter part,
+    :func:`em3d_core.surface_index.window_average_matrix`), outlier windows dropped.
 
     Returns
     -------
@@ -1223,7 +1226,13 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     ru = (cue.centres_u[gj] - off) / (b * d)
     target = np.log(cue.depth_m[gi, gj])
     wts = np.ones(target.size)
-    avg = window_average_matrix(rv, ru, seg_s.shape, window_px=cue.window_px, spacing_px=b * d)
+    energy = None
+    if s0 is not None:          # the texture's spectral energy scales with the squared shading
+        from em3d_core.continuity import block_mean
+        energy = np.square(np.nan_to_num(block_mean(np.asarray(s0, np.float32), d), nan=0.0))
+        energy = energy[:seg_s.shape[0], :seg_s.shape[1]]
+    avg = window_average_matrix(rv, ru, seg_s.shape, window_px=cue.window_px, spacing_px=b * d,
+                                cell_weights=energy)
     dolp_c = np.clip(np.nan_to_num(dolp_s), 0, 1)
     # grazing pixels (limbs) carry huge, unreliable slopes: weights from the zenith at the initial index
     make_relief = polarization_relief(

@@ -17,7 +17,9 @@ the paper method):
 
 * the relief integrated from the polarization normals is averaged over each cue window with the
   cepstrum's weight (the power spectrum of a Hann-windowed patch weighs each pixel by the window
-  squared, :func:`window_average_matrix`) before it is compared with that window's depth;
+  squared times its texture energy, ~ the squared intensity S0^2: a window across a shading
+  gradient, as near a limb, reads the depth of its brighter part; :func:`window_average_matrix`)
+  before it is compared with that window's depth;
 * the DoLP is debiased for noise (:func:`debias_dolp`): the magnitude of noisy Stokes components
   is biased up (Rice), which near a frontal apex (true DoLP ~0.001, measured ~0.015) makes the
   zenith 20-30 deg too steep and the fitted index high;
@@ -168,8 +170,12 @@ def window_average_matrix(rv: np.ndarray, ru: np.ndarray, shape: tuple[int, int]
     Notes
     -----
     The cue's depth of a window is the DH rotation of its Hann-windowed power spectrum, in which each
-    pixel counts with the window squared (times its texture energy, random and not modelled). The
-    weights are normalized to sum to 1 per row over the cells inside the grid.
+    pixel counts with the window squared times its texture energy: the spectra of the window's parts
+    add, so to first order the cepstrum's angle is their energy-weighted mean (checked against the
+    cepstrum on two-shade patches, tests/core/test_surface_index.py; for angle spreads beyond ~0.03
+    rad the log spectrum favours the stronger part still more). The energy is the squared local
+    intensity times the texture's contrast, whose random part is not modelled. The weights are
+    normalized to sum to 1 per row over the cells inside the grid.
     """
     from scipy import sparse
 

@@ -170,3 +170,44 @@ def test_relief_fit_does_not_claim_an_index_across_a_depth_step(rng):
     relief = polarization_relief(dolp, pr["phi"], mask, pr["x"], pr["y"], pr["rays"], pr["f"], avg)(0.0)
     fit = fit_relief_index(relief, target, ns_min=1.2, ns_max=2.5, correlation=window_correlation(WINDOW_PX, STRIDE_PX))
     assert not fit.determined, fit
+
+
+def test_window_model_weighs_the_texture_energy_like_the_cepstrum(rng):
+    """What the cue reads on a window that spans a shading step: the cepstrum's angle (independent
+    truth: :func:`~em3d_core.cepstrum.cepstrum_rotation_batch` on textured patches through two-lobe
+    PSFs) is the squared-Hann average of the local angles weighted by the texture energy, ~ the
+    squared intensity (the power spectrum adds the parts' spectra), not the plain squared-Hann
+    average: :func:`window_average_matrix` with ``cell_weights = S0^2`` predicts it. Left half at
+    rotation 0.5 rad and intensity 1, right half 0.015 rad further and intensity 0.25 (a limb
+    window's shading; 160 patches, this seed: measured 0.4999, energy-weighted 0.5009, plain 0.5075)."""
+    from scipy import ndimage, signal
+
+    from em3d_core.cepstrum import cepstrum_rotation_batch
+    from em3d_core.surface_index import window_average_matrix
+    from recon_synth import two_lobe_psf
+
+    n, pad, a1, da, dark = 96, 32, 0.5, 0.015, 0.25
+    big = n + 2 * pad
+    left = np.zeros((big, big), bool)
+    left[:, :big // 2] = True
+    shade = np.where(left, 1.0, dark)
+    k1, k2 = two_lobe_psf(a1), two_lobe_psf(a1 + da)
+    patches = []
+    for _ in range(160):
+        t = ndimage.gaussian_filter(rng.standard_normal((big, big)), 1.0)
+        scene = shade * (1 + 0.5 * t / t.std())
+        img = (signal.fftconvolve(np.where(left, scene, 0.0), k1, mode="same")
+               + signal.fftconvolve(np.where(left, 0.0, scene), k2, mode="same"))
+        patches.append(img[pad:pad + n, pad:pad + n])
+    measured = float(np.median(cepstrum_rotation_batch(np.array(patches, np.float32), sep_min_px=25,
+                                                       sep_max_px=40).angle_rad))
+    angle = np.where(left, a1, a1 + da)[pad:pad + n, pad:pad + n].ravel()
+    c = np.array([(n - 1) / 2])
+
+    def model(weights):
+        return float((window_average_matrix(c, c, (n, n), window_px=n, spacing_px=1.0, cell_weights=weights) @ angle)[0])
+
+    weighted, plain = model(shade[pad:pad + n, pad:pad + n] ** 2), model(None)
+    # the cepstrum sits at (or a little beyond: the log spectrum favours the stronger part) the
+    # energy-weighted average, far from the plain one
+    assert abs(measured - weighted) < 0.3 * abs(measured - plain), (measured, weighted, plain)
