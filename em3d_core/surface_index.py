@@ -306,9 +306,11 @@ def fit_relief_index(relief_of_index: Callable[[float], np.ndarray], target: np.
 
     Notes
     -----
-    ``c(n)`` is the weighted mean squared residual after the best offset (:func:`relief_misfit`),
-    minimized by a scan and Brent (:func:`fit_index_by_relief`), then again without the outlier
-    windows. About the minimum the relief is linearized, ``relief_i(n) ~ relief_i(n_s) + J_i dn``
+    The start minimizes the residuals' robust scale (their median absolute deviation; unweighted)
+    over the whole range, so that wrong cepstrum peaks cannot place it; the windows beyond ``clip``
+    robust deviations there are left out, and ``c(n)``, the weighted mean squared residual after
+    the best offset (:func:`relief_misfit`), is minimized by a scan and Brent
+    (:func:`fit_index_by_relief`) over the whole range, then again without the outliers of that fit. About the minimum the relief is linearized, ``relief_i(n) ~ relief_i(n_s) + J_i dn``
     (``J`` by central differences ``step`` away); with the residual variance ``s^2`` (K windows, two
     parameters: offset and index) and ``K_eff = K / correlation`` independent windows the
     statistical uncertainty is ``s / sqrt(K_eff mean((J - mean J)^2))`` (Gauss-Newton,
@@ -330,14 +332,35 @@ def fit_relief_index(relief_of_index: Callable[[float], np.ndarray], target: np.
     def cost_with(w):
         return lambda n: relief_misfit(relief_of_index(float(n)), t, w)
 
-    n1 = fit_index_by_relief(cost_with(np.where(ok, w0, 0.0)), ns_min=ns_min, ns_max=ns_max, xatol=xatol)
+    def robust_scale(n: float) -> float:
+        """MAD of the residuals about their median: wrong cepstrum peaks (tens of % off) do not move it."""
+        r = t - relief_of_index(float(n))
+        f = ok & np.isfinite(r)
+        if f.sum() < 6:
+            return float("nan")
+        return float(np.median(np.abs(r[f] - np.median(r[f]))))
+
+    def inliers(n: float) -> tuple[np.ndarray, np.ndarray]:
+        r = t - relief_of_index(float(n))
+        f = ok & np.isfinite(r)
+        med = np.median(r[f])
+        mad = 1.4826 * np.median(np.abs(r[f] - med))
+        return f, f & (np.abs(r - med) <= clip * max(mad, 1e-12))
+
+    # the start is robust: a handful of gross outliers dominate a squared misfit over a small relief
+    # (the simulated 15 mm sphere: rms 10-18 % against a 2 mm MAD; the squared misfit was flat in n
+    # and its minimum, searched only 0.2 around, landed 0.36 off), then the squared misfit over the
+    # whole range on the inliers of that start, then the inliers of that fit
+    n0 = fit_index_by_relief(robust_scale, ns_min=ns_min, ns_max=ns_max, xatol=xatol, n_scan=27)
+    if not np.isfinite(n0):
+        return nan
+    _, keep0 = inliers(n0)
+    if keep0.sum() < 6:
+        return nan
+    n1 = fit_index_by_relief(cost_with(np.where(keep0, w0, 0.0)), ns_min=ns_min, ns_max=ns_max, xatol=xatol)
     if not np.isfinite(n1):
         return nan
-    r = t - relief_of_index(n1)
-    fin = ok & np.isfinite(r)
-    med = np.median(r[fin])
-    mad = 1.4826 * np.median(np.abs(r[fin] - med))
-    keep = fin & (np.abs(r - med) <= clip * max(mad, 1e-12))
+    fin, keep = inliers(n1)
     w = np.where(keep, w0, 0.0)
     k = int(keep.sum())
     if k < 6:

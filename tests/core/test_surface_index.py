@@ -211,3 +211,23 @@ def test_window_model_weighs_the_texture_energy_like_the_cepstrum(rng):
     # the cepstrum sits at (or a little beyond: the log spectrum favours the stronger part) the
     # energy-weighted average, far from the plain one
     assert abs(measured - weighted) < 0.3 * abs(measured - plain), (measured, weighted, plain)
+
+
+@pytest.mark.parametrize("n_true", [1.4, 1.8])
+def test_gross_outlier_windows_do_not_move_the_relief_fit(n_true):
+    """Wrong cepstrum peaks (3 % of the windows 30-100 % too far: the simulated cue has ~5 % such
+    windows) dominate a squared misfit over a small relief. On the 15 mm sphere at 0.52 m (12-cell
+    windows, 0.1 % cue noise) the fit with them equals the fit without (the start is the residuals'
+    robust scale); before, the squared misfit's start, refined only 0.2 around, claimed 1.724 for
+    1.8 (sigma 0.013, 0.076 off) where the clean windows give 1.79."""
+    rng = np.random.default_rng(8)
+    pr = _sphere_relief(rng, n_true=n_true, radius_m=0.015, front_m=0.52, cell_px=8, cue_noise_rel=0.001)
+    _, clean = _fit(pr, 8)
+    k = pr["target"].size
+    bad = rng.choice(k, int(0.03 * k), replace=False)
+    pr["target"] = pr["target"].copy()
+    pr["target"][bad] += np.log(rng.uniform(1.3, 2.0, bad.size))
+    _, fit = _fit(pr, 8)
+    assert fit.rejected >= bad.size
+    assert abs(fit.n_s - clean.n_s) < 0.003, (fit, clean)
+    assert not fit.determined or abs(fit.n_s - n_true) < 0.03, fit
