@@ -71,7 +71,7 @@ FULL_W, FULL_H = 2448, 2048
 class SphereSetup:
     """One simulated sphere: radius (m), nearest point (m, on the optical axis), square window (px,
     centred on the sensor), samples per pixel, simulator depth layers, wall depth (m; 0 = no wall),
-    the scene's seed."""
+    the scene's seed, the sphere's noise texture: feature size (m) and contrast."""
 
     radius_m: float = 0.015
     front_m: float = 0.52

@@ -307,7 +307,7 @@ def fit_relief_index(relief_of_index: Callable[[float], np.ndarray], target: np.
     Notes
     -----
     The start minimizes the residuals' robust scale (their median absolute deviation; unweighted)
-    over the whole range, so that wrong cepstrum peaks cannot place it; the windows beyond ``clip``
+    on the scan grid over the whole range, so that wrong cepstrum peaks cannot place it; the windows beyond ``clip``
     robust deviations there are left out, and ``c(n)``, the weighted mean squared residual after
     the best offset (:func:`relief_misfit`), is minimized by a scan and Brent
     (:func:`fit_index_by_relief`) over the whole range, then again without the outliers of that fit. About the minimum the relief is linearized, ``relief_i(n) ~ relief_i(n_s) + J_i dn``
@@ -350,10 +350,14 @@ def fit_relief_index(relief_of_index: Callable[[float], np.ndarray], target: np.
     # the start is robust: a handful of gross outliers dominate a squared misfit over a small relief
     # (the simulated 15 mm sphere: rms 10-18 % against a 2 mm MAD; the squared misfit was flat in n
     # and its minimum, searched only 0.2 around, landed 0.36 off), then the squared misfit over the
-    # whole range on the inliers of that start, then the inliers of that fit
-    n0 = fit_index_by_relief(robust_scale, ns_min=ns_min, ns_max=ns_max, xatol=xatol, n_scan=27)
-    if not np.isfinite(n0):
+    # whole range on the inliers of that start, then the inliers of that fit. The start is the best
+    # of the squared misfit's own scan grid (the reliefs are memoized: no extra integrations); it
+    # only has to tell the inliers
+    grid = np.linspace(ns_min, ns_max, 9)
+    scales = np.array([robust_scale(g) for g in grid])
+    if not np.any(np.isfinite(scales)):
         return nan
+    n0 = float(grid[int(np.nanargmin(scales))])
     _, keep0 = inliers(n0)
     if keep0.sum() < 6:
         return nan
