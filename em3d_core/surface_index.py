@@ -17,7 +17,9 @@ the paper method):
 
 * the relief integrated from the polarization normals is averaged over each cue window with the
   cepstrum's weight (the power spectrum of a Hann-windowed patch weighs each pixel by the window
-  squared, :func:`window_average_matrix`) before it is compared with that window's depth;
+  squared times its texture energy, ~ the squared intensity S0^2: a window across a shading
+  gradient, as near a limb, reads the depth of its brighter part; :func:`window_average_matrix`)
+  before it is compared with that window's depth;
 * the DoLP is debiased for noise (:func:`debias_dolp`): the magnitude of noisy Stokes components
   is biased up (Rice), which near a frontal apex (true DoLP ~0.001, measured ~0.015) makes the
   zenith 20-30 deg too steep and the fitted index high;
@@ -168,8 +170,12 @@ def window_average_matrix(rv: np.ndarray, ru: np.ndarray, shape: tuple[int, int]
     Notes
     -----
     The cue's depth of a window is the DH rotation of its Hann-windowed power spectrum, in which each
-    pixel counts with the window squared (times its texture energy, random and not modelled). The
-    weights are normalized to sum to 1 per row over the cells inside the grid.
+    pixel counts with the window squared times its texture energy: the spectra of the window's parts
+    add, so to first order the cepstrum's angle is their energy-weighted mean (checked against the
+    cepstrum on two-shade patches, tests/core/test_surface_index.py; for angle spreads beyond ~0.03
+    rad the log spectrum favours the stronger part still more). The energy is the squared local
+    intensity times the texture's contrast, whose random part is not modelled. The weights are
+    normalized to sum to 1 per row over the cells inside the grid.
     """
     from scipy import sparse
 
@@ -300,9 +306,11 @@ def fit_relief_index(relief_of_index: Callable[[float], np.ndarray], target: np.
 
     Notes
     -----
-    ``c(n)`` is the weighted mean squared residual after the best offset (:func:`relief_misfit`),
-    minimized by a scan and Brent (:func:`fit_index_by_relief`), then again without the outlier
-    windows. About the minimum the relief is linearized, ``relief_i(n) ~ relief_i(n_s) + J_i dn``
+    The start minimizes the residuals' robust scale (their median absolute deviation; unweighted)
+    on the scan grid over the whole range, so that wrong cepstrum peaks cannot place it; the windows beyond ``clip``
+    robust deviations there are left out, and ``c(n)``, the weighted mean squared residual after
+    the best offset (:func:`relief_misfit`), is minimized by a scan and Brent
+    (:func:`fit_index_by_relief`) over the whole range, then again without the outliers of that fit. About the minimum the relief is linearized, ``relief_i(n) ~ relief_i(n_s) + J_i dn``
     (``J`` by central differences ``step`` away); with the residual variance ``s^2`` (K windows, two
     parameters: offset and index) and ``K_eff = K / correlation`` independent windows the
     statistical uncertainty is ``s / sqrt(K_eff mean((J - mean J)^2))`` (Gauss-Newton,
@@ -324,14 +332,39 @@ def fit_relief_index(relief_of_index: Callable[[float], np.ndarray], target: np.
     def cost_with(w):
         return lambda n: relief_misfit(relief_of_index(float(n)), t, w)
 
-    n1 = fit_index_by_relief(cost_with(np.where(ok, w0, 0.0)), ns_min=ns_min, ns_max=ns_max, xatol=xatol)
+    def robust_scale(n: float) -> float:
+        """MAD of the residuals about their median: wrong cepstrum peaks (tens of % off) do not move it."""
+        r = t - relief_of_index(float(n))
+        f = ok & np.isfinite(r)
+        if f.sum() < 6:
+            return float("nan")
+        return float(np.median(np.abs(r[f] - np.median(r[f]))))
+
+    def inliers(n: float) -> tuple[np.ndarray, np.ndarray]:
+        r = t - relief_of_index(float(n))
+        f = ok & np.isfinite(r)
+        med = np.median(r[f])
+        mad = 1.4826 * np.median(np.abs(r[f] - med))
+        return f, f & (np.abs(r - med) <= clip * max(mad, 1e-12))
+
+    # the start is robust: a handful of gross outliers dominate a squared misfit over a small relief
+    # (the simulated 15 mm sphere: rms 10-18 % against a 2 mm MAD; the squared misfit was flat in n
+    # and its minimum, searched only 0.2 around, landed 0.36 off), then the squared misfit over the
+    # whole range on the inliers of that start, then the inliers of that fit. The start is the best
+    # of the squared misfit's own scan grid (the reliefs are memoized: no extra integrations); it
+    # only has to tell the inliers
+    grid = np.linspace(ns_min, ns_max, 9)
+    scales = np.array([robust_scale(g) for g in grid])
+    if not np.any(np.isfinite(scales)):
+        return nan
+    n0 = float(grid[int(np.nanargmin(scales))])
+    _, keep0 = inliers(n0)
+    if keep0.sum() < 6:
+        return nan
+    n1 = fit_index_by_relief(cost_with(np.where(keep0, w0, 0.0)), ns_min=ns_min, ns_max=ns_max, xatol=xatol)
     if not np.isfinite(n1):
         return nan
-    r = t - relief_of_index(n1)
-    fin = ok & np.isfinite(r)
-    med = np.median(r[fin])
-    mad = 1.4826 * np.median(np.abs(r[fin] - med))
-    keep = fin & (np.abs(r - med) <= clip * max(mad, 1e-12))
+    fin, keep = inliers(n1)
     w = np.where(keep, w0, 0.0)
     k = int(keep.sum())
     if k < 6:
