@@ -8,6 +8,14 @@ are freed (or trims its heap top), so every temporary starts on fresh pages: one
 costs ~10 us, i.e. ~25 ms for each fresh 10 MB array -- about 0.2 s of a frame's reconstruction
 went to page faults. Keeping freed memory in the process's heap lets later temporaries reuse pages
 that are already mapped.
+
+Two more sources of fresh pages, measured with ``perf record -e page-faults`` on the speed frame
+(~12k faults per warm reconstruction): the worker threads' own malloc arenas (each thread of the
+fan-out gets a secondary arena, whose 64 MiB heaps glibc unmaps or ``MADV_DONTNEED``-shrinks when
+they empty, so a thread's temporaries start on fresh pages again) and blocks above the mmap
+threshold (32 MiB at most: SuperLU's factor storage, a few full-grid stacks), which always come
+from and go back to ``mmap``. One arena for all threads and no mmap'd chunks leave ~4k faults,
+nearly all inside SuperLU's first writes to its (over-allocated, partly touched) factor storage.
 """
 from __future__ import annotations
 
@@ -51,19 +59,26 @@ def map_parallel(fn: Callable[[Any], Any], items: Iterable[Any], *, threads: int
         return list(pool.map(fn, items))
 
 
-_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -2, -3, -4, -8
 
 
 def retain_freed_memory(*, mmap_threshold_bytes: int = 32 << 20, trim_threshold_bytes: int = 1 << 30,
-                        top_pad_bytes: int = 64 << 20) -> bool:
+                        top_pad_bytes: int = 64 << 20, mmap_chunks: bool = False, one_arena: bool = True) -> bool:
     """Ask glibc's allocator to keep freed memory for reuse (``mallopt``); process-wide.
+
+    Call it early, before the fan-out's first threads (a thread that already has its own arena
+    keeps it).
 
     Parameters
     ----------
     mmap_threshold_bytes : blocks below this come from the heap, not from ``mmap`` (glibc's
-        maximum is 32 MiB on 64-bit systems).
+        maximum is 32 MiB on 64-bit systems); only matters with ``mmap_chunks``.
     trim_threshold_bytes : free memory at the heap top kept before it is returned to the system.
     top_pad_bytes : extra memory requested each time the heap grows.
+    mmap_chunks : allow blocks above the threshold to be mmap'd (glibc's default); False: every
+        block comes from the heap (``M_MMAP_MAX`` 0), so that large blocks reuse mapped pages too.
+    one_arena : all threads allocate from the main arena (``M_ARENA_MAX`` 1), whose heap keeps its
+        memory; the fan-out's threads allocate few, large blocks, so the shared lock costs nothing.
 
     Returns
     -------
@@ -80,4 +95,8 @@ def retain_freed_memory(*, mmap_threshold_bytes: int = 32 << 20, trim_threshold_
     ok = mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold_bytes)) == 1
     ok &= mallopt(_M_TRIM_THRESHOLD, int(trim_threshold_bytes)) == 1
     ok &= mallopt(_M_TOP_PAD, int(top_pad_bytes)) == 1
+    if not mmap_chunks:
+        ok &= mallopt(_M_MMAP_MAX, 0) == 1
+    if one_arena:
+        ok &= mallopt(_M_ARENA_MAX, 1) == 1
     return bool(ok)
