@@ -56,7 +56,11 @@ Speed (``python -m benchmark.speed_reconstruct``). Per-pixel full-grid arithmeti
 pages are expensive in the project's VMs, see :mod:`em3d_core.runtime`); sines and cosines of
 float32 data (AoLP, DoLP) in float32; independent work (depth-cue window batches, the segments of
 the joint solve and of the relief fit, the joint solve's two families, separate filters, strips) on
-up to :func:`em3d_core.runtime.max_threads` threads, with the results of the serial loop.
+up to :func:`em3d_core.runtime.max_threads` threads, with the results of the serial loop. The depth
+cue (stage 2, which reads only the raw frame) runs beside the polarimetry and the cue-independent
+part of stage 3 (DoLP continuity test, watershed edge map): the times of stages 1-3 in
+:attr:`ReconstructionResult.timings_s` then overlap (their sum exceeds the elapsed time; ``total``
+is the elapsed time).
 """
 from __future__ import annotations
 
@@ -123,7 +127,8 @@ class ReconstructionResult:
     segments : per-segment results.
     dcd : int, discontinuity of DoLP (paper's DCD) and ``continuous`` its verdict.
     coverage : share of depth-cue windows with a raw depth (over windows with signal).
-    timings_s : seconds per stage (:data:`STAGES`) and ``total``.
+    timings_s : seconds per stage (:data:`STAGES`; stages 1-3 overlap, see the module docstring) and
+        ``total`` (elapsed).
     maps : intermediate maps for figures (DoLP, AoLP, raw zenith/azimuth, raw depth, GDOLP, completed
         depth, corrected zenith/azimuth).
     method, binning, settings : what produced it.
@@ -359,6 +364,64 @@ def _polarization(raw: np.ndarray, camera: Camera, method: str, cfg: Reconstruct
     dolp = st.dolp(s).astype(np.float64)
     aolp = st.aolp(s).astype(np.float64)
     return s[0].astype(np.float64), dolp, aolp, 2, sat
+
+
+@dataclass
+class _PolarBranch:
+    """What the cue-independent branch of stages 1 and 3 produces (:func:`_polarization_branch`)."""
+
+    s0: np.ndarray
+    dolp: np.ndarray
+    aolp: np.ndarray
+    binning: int
+    signal: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    rays: np.ndarray
+    theta_raw: np.ndarray
+    continuity: Continuity
+    factor: int                         # the continuity test's downsampling of the working grid
+    edges: np.ndarray | None
+    pol_vec: tuple[np.ndarray, np.ndarray] | None
+    polarimetry_s: float
+    continuity_s: float
+
+
+def _polarization_branch(raw: np.ndarray, camera: Camera, method: str, cfg: Reconstruction, *,
+                         edges: bool, pol_vec: bool) -> _PolarBranch:
+    """Stage 1 and the parts of stage 3 that need no depth cue: Stokes, DoLP, AoLP, signal mask, rays
+    and raw zenith; the DoLP continuity test (``dcd_downsample`` sensor pixels per block); with ``edges`` the watershed's
+    edge map (:func:`_edge_strength`; used only when the cue finds several depth levels, but built
+    here, beside the cue, where it costs no wall time on a machine with a core to spare); with
+    ``pol_vec`` :func:`_dolp_vector` of (DoLP, AoLP). Runs beside :func:`_cue_branch`; times in s."""
+    t0 = time.perf_counter()
+    s0, dolp, aolp, b, sat = _polarization(raw, camera, method, cfg)
+    shape = dolp.shape
+    level = float(np.percentile(s0[::4, ::4], 99.9))
+    signal = (s0 > cfg.dark_fraction * level) & ~sat & np.isfinite(dolp)
+    x, y, rays = _grid_rays(camera, shape, b)
+    theta_raw = np.empty(shape)
+    _zenith_into(theta_raw, dolp, cfg.initial_ns)
+    t1 = time.perf_counter()
+    factor = max(1, int(round(cfg.dcd_downsample / b)))
+    cont = dolp_continuity(dolp, factor=factor, threshold=cfg.gdolp_threshold,
+                           dcd_threshold=cfg.dcd_threshold_px, valid=signal)
+    edge_map = _edge_strength(dolp, s0, signal) if edges else None
+    vec = _dolp_vector(dolp, aolp) if pol_vec else None
+    return _PolarBranch(s0, dolp, aolp, b, signal, x, y, rays, theta_raw, cont, factor, edge_map, vec,
+                        polarimetry_s=t1 - t0, continuity_s=time.perf_counter() - t1)
+
+
+def _cue_branch(raw: np.ndarray, camera: Camera, *, pooled: bool) -> tuple[DepthCue, DepthCue | None, float]:
+    """Stage 2: the raw depth cue and, with ``pooled``, the pooled-spectra cue; and its time (s).
+    Reads only the raw frame and the camera (runs beside :func:`_polarization_branch`)."""
+    t0 = time.perf_counter()
+    s0_sum = s0_sliding_sum(raw, dark=dark_level(raw, camera))
+    eight_bit = raw.dtype == np.uint8 and camera.sensor.bit_depth > 8
+    cue = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit)
+    # improved: a second cue from pooled spectra (fewer voids, less noise) sets each segment's level
+    cue_level = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit, pool=True) if pooled else None
+    return cue, cue_level, time.perf_counter() - t0
 
 
 def _cell_coords(cue: DepthCue, shape: tuple[int, int], binning: int) -> tuple[np.ndarray, np.ndarray]:
@@ -688,39 +751,32 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     t_start = time.perf_counter()
     clock = [t_start]
 
-    def lap(name: str) -> None:
+    def lap(name: str, seconds: float | None = None) -> None:
+        """Close stage ``name``: the time since the previous lap, or ``seconds`` (a stage that ran
+        beside another; the next lap then counts from now)."""
         now = time.perf_counter()
-        timings[name] = now - clock[0]
+        timings[name] = now - clock[0] if seconds is None else seconds
         clock[0] = now
         if bar is not None:
             bar.set_postfix_str(name)
             bar.update(1)
 
     improved = method == "improved"
-    # 1 ---------------------------------------------------------------- polarimetry
-    s0, dolp, aolp, b, sat = _polarization(raw, camera, method, cfg)
+    # 1-3: the depth cue reads only the raw frame, the polarimetry and the DoLP's continuity tests only
+    # the Stokes components: the two branches run side by side (their stage times overlap)
+    pol, (cue, cue_level, t_cue) = _map_parallel(
+        lambda branch: branch(), [
+            lambda: _polarization_branch(raw, camera, method, cfg, edges=improved and mask is None,
+                                         pol_vec=improved),
+            lambda: _cue_branch(raw, camera, pooled=improved and cfg.cue_level_pooled)])
+    s0, dolp, aolp, b, signal, factor = pol.s0, pol.dolp, pol.aolp, pol.binning, pol.signal, pol.factor
+    x, y, rays, theta_raw, cont = pol.x, pol.y, pol.rays, pol.theta_raw, pol.continuity
     shape = dolp.shape
-    level = float(np.percentile(s0[::4, ::4], 99.9))
-    signal = (s0 > cfg.dark_fraction * level) & ~sat & np.isfinite(dolp)
-    x, y, rays = _grid_rays(camera, shape, b)
-    theta_raw = np.empty(shape)
-    _zenith_into(theta_raw, dolp, cfg.initial_ns)
-    lap("polarimetry")
-
-    # 2 ---------------------------------------------------------------- diffraction depth cue
-    s0_sum = s0_sliding_sum(raw, dark=dark_level(raw, camera))
-    eight_bit = raw.dtype == np.uint8 and camera.sensor.bit_depth > 8
-    cue = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit)
-    # improved: a second cue from pooled spectra (fewer voids, less noise) sets each segment's level
-    cue_level = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit, pool=True) \
-        if improved and cfg.cue_level_pooled else None
     rv, ru = _cell_coords(cue, shape, b)
-    lap("depth_cue")
+    lap("polarimetry", pol.polarimetry_s)
+    lap("depth_cue", t_cue)
 
     # 3 ---------------------------------------------------------------- continuity, segmentation
-    factor = max(1, int(round(cfg.dcd_downsample / b)))
-    cont = dolp_continuity(dolp, factor=factor, threshold=cfg.gdolp_threshold,
-                           dcd_threshold=cfg.dcd_threshold_px, valid=signal)
     # the DoLP says continuous (the paper's test): only a strong depth step (3x the jump) may still cut
     jump = cfg.depth_jump_rel * (3.0 if cont.continuous else 1.0)
     markers = _depth_markers(cue, shape, b, cfg, jump) if (improved and mask is None) else None
@@ -728,7 +784,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         labels = segments_from_mask(_resize_mask(mask, shape, camera.frame_shape, b), min_px=1)
         labels = np.where(signal, labels, 0).astype(np.int32)
     elif markers is not None and markers.max() > 1:
-        edges = _edge_strength(dolp, s0, signal)
+        edges = pol.edges if pol.edges is not None else _edge_strength(dolp, s0, signal)
         if not cont.continuous:
             edges = edges + upsample_nearest(cont.discontinuity, factor, shape)
         if signal.size > 300_000:          # a full frame: the watershed on 2x2 blocks, labels repeated back
@@ -747,7 +803,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     if mask is None:
         labels = _merge_segments_without_cue(labels, cue, b)
     n_seg = int(labels.max())
-    lap("continuity")
+    lap("continuity", (time.perf_counter() - clock[0]) + pol.continuity_s)
 
     # 4 ---------------------------------------------------------------- completion per segment
     completed = np.full(shape, np.nan)
@@ -785,7 +841,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     # 5 ---------------------------------------------------------------- normals of the depth, azimuth
     joint: dict[int, float] = {}
     if improved:
-        pol_vec = _dolp_vector(dolp, aolp)
+        pol_vec = pol.pol_vec
         phi, families, theta_diff, phi_diff, relax = _disambiguate_improved(aolp, dolp, labels, completed, camera,
                                                                             b, cfg, cue.stride_px, pol_vec=pol_vec)
         joint = (_disambiguate_joint(aolp, dolp, labels, phi, families, cue, camera, b, cfg, pol_vec=pol_vec)
