@@ -839,16 +839,36 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     lap("completion")
 
     # 5 ---------------------------------------------------------------- normals of the depth, azimuth
+    # (improved: each segment's azimuth solve and then, on the same thread, its relief fit of stage 6:
+    # a segment's fit waits only for its own azimuths, not for the largest segment's joint solve)
     joint: dict[int, float] = {}
+    relief: dict[int, tuple] = {}
     if improved:
         pol_vec = pol.pol_vec
         phi, families, theta_diff, phi_diff, relax = _disambiguate_improved(aolp, dolp, labels, completed, camera,
                                                                             b, cfg, cue.stride_px, pol_vec=pol_vec)
-        joint = (_disambiguate_joint(aolp, dolp, labels, phi, families, cue, camera, b, cfg, pol_vec=pol_vec)
-                 if cfg.joint_azimuth else {})
-        for k in list(families):
-            if k not in joint:           # the joint solve's segments need no relaxation
+        solve_joint = (_joint_solver(aolp, dolp, labels, phi, families, cue, camera, b, cfg, pol_vec=pol_vec)
+                       if cfg.joint_azimuth else None)
+
+        def azimuth_and_index(k: int) -> tuple[float | None, tuple, float]:
+            """Segment k's joint solve (else its relaxed choice) and relief fit; the solve's time (s)."""
+            t0 = time.perf_counter()
+            misfit = solve_joint(k) if solve_joint is not None else None
+            if misfit is None:           # the joint solve's segments need no relaxation
                 relax(k)
+            t_az = time.perf_counter() - t0
+            return misfit, _relief_index(k, labels, dolp, phi, cue, camera, b, cfg,
+                                         hypotheses=HYPOTHESES[:1] if misfit is not None else HYPOTHESES), t_az
+
+        # segments are independent (each writes only its own pixels of phi and its own families entry)
+        fitted = [k for k in range(1, n_seg + 1) if k in families]
+        t_fan = time.perf_counter()
+        per_seg = _map_parallel(azimuth_and_index, fitted)
+        for k, (misfit, fit, _) in zip(fitted, per_seg):
+            if misfit is not None:
+                joint[k] = misfit
+            relief[k] = fit
+        t_azimuth = (t_fan - clock[0]) + max((r[2] for r in per_seg), default=0.0)
     else:
         n_diff = depth_normals(completed, x, y)
         theta_diff, phi_diff = reference_angles(n_diff, rays)
@@ -860,8 +880,14 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
                 continue
             phi[seg] = resolve_azimuth(aolp, phi_diff, family="diffuse")[seg]
             families[k] = ("diffuse", float("nan"))
+        t_azimuth = None
     phi_raw = np.where(labels > 0, aolp + np.pi / 2, np.nan)        # the blind choice of Fig. S12c
-    lap("disambiguation")
+    if t_azimuth is None:
+        lap("disambiguation")
+    else:                                # stage 6 counts from the end of the slowest azimuth solve
+        start5 = clock[0]
+        lap("disambiguation", t_azimuth)
+        clock[0] = start5 + t_azimuth
 
     # 6 ---------------------------------------------------------------- surface index per segment
     ns = {}
@@ -878,11 +904,6 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             s22_cache.append(edge & cue_valid_px & np.isfinite(theta_diff) & np.isfinite(dolp))
         return s22_cache[0]
 
-    # the relief fits of the segments are independent (each reads only its own pixels): in parallel
-    fitted = [k for k in range(1, n_seg + 1) if k in families] if improved else []
-    relief = dict(zip(fitted, _map_parallel(
-        lambda k: _relief_index(k, labels, dolp, phi, cue, camera, b, cfg,
-                                hypotheses=HYPOTHESES[:1] if k in joint else HYPOTHESES), fitted)))
     # improved, optionally: the zeniths from the noise-debiased DoLP (the relief fit reads it so)
     dolp_z = (_debiased_dolp(dolp, aolp, labels, list(families), cfg, b)
               if improved and cfg.zenith_debiased_dolp else dolp)
@@ -1039,7 +1060,7 @@ def _disambiguate_improved(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarra
                             + uy * upsample_nearest(fy.astype(np.float32), c, (bh, bw)) >= 0,
                             np.float32(1), np.float32(-1))
         choice = np.where(sign > 0, cand[0], cand[1])
-        phi[box] = np.where(sb, choice, phi[box])
+        np.copyto(phi[box], choice, where=sb)      # only its own pixels: other segments run beside it
     theta_diff = upsample_nearest(td_c, c, (h, w))
     phi_diff = upsample_nearest(pd_c, c, (h, w))
     return phi, families, theta_diff, phi_diff, relax
@@ -1060,29 +1081,30 @@ def _prior_windows(seg: np.ndarray, cue: DepthCue, b: int, cfg: Reconstruction
     return gi, gj, vals[gi, gj]
 
 
-def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: np.ndarray,
-                        families: dict[int, tuple[str, float]], cue: DepthCue, camera: Camera, b: int,
-                        cfg: Reconstruction, pol_vec: tuple[np.ndarray, np.ndarray] | None = None
-                        ) -> dict[int, float]:
+def _joint_solver(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: np.ndarray,
+                  families: dict[int, tuple[str, float]], cue: DepthCue, camera: Camera, b: int,
+                  cfg: Reconstruction, pol_vec: tuple[np.ndarray, np.ndarray] | None = None):
     """Azimuth sign per segment from the joint polarization / cue-depth solve (improved method).
 
     For each segment with at least ``min_joint_windows`` cue windows on it, the log depth and the
     relaxed azimuth sign are solved together on a coarse grid (:func:`em3d_core.polarization_depth.
     solve_signed_depth`, zenith at the initial index); the signed AoLP direction ``s a`` of the
     solve grid, upsampled bilinearly, then picks each working-grid pixel's azimuth between its two
-    candidates (of the segment's family). ``phi`` is updated in place.
+    candidates (of the segment's family).
 
     Returns
     -------
-    {label: prior misfit} for the segments so solved (the others keep the step-5 choice).
-    ``pol_vec``: :func:`_dolp_vector` of (dolp, aolp) if already computed.
+    ``solve(k)``: the joint solve of segment k, which updates ``phi`` on the segment's pixels and
+    ``families[k]`` in place and returns the prior misfit, or None where the segment is not so solved
+    (it keeps the step-5 choice). Segments are independent: ``solve`` may run on several threads at
+    once (each writes only its own pixels and entry). ``pol_vec``: :func:`_dolp_vector` of (dolp,
+    aolp) if already computed.
     """
     from em3d_core.continuity import block_mean
     from em3d_core.polarization_depth import (dolp_noise_floor, dolp_reliability, reference_field,
                                               solve_signed_depth)
 
     h, w = labels.shape
-    out: dict[int, float] = {}
     pol_cache: dict[int, tuple] = {}
     dcos, dsin = pol_vec if pol_vec is not None else _dolp_vector(dolp, aolp)
 
@@ -1093,14 +1115,14 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
                             _solve_grid(labels.shape, b, d, camera))
         return pol_cache[d]
 
-    def one(k: int) -> None:
-        """The joint solve of segment k (writes phi on its pixels, families[k], out[k])."""
+    def one(k: int) -> float | None:
+        """The joint solve of segment k (writes phi on its pixels and families[k]): its prior misfit."""
         if k not in families:
-            return
+            return None
         seg = (labels == k) & np.isfinite(dolp) & np.isfinite(aolp)
         gi, gj, zc = _prior_windows(seg, cue, b, cfg)
         if zc.size < cfg.min_joint_windows:
-            return
+            return None
         def grid(d: int):
             seg_s = _seg_block_mean(seg, d, 0.0) > 0.99
             # polarization of every pixel (the occluding-contour condition looks across the segment's edge)
@@ -1124,7 +1146,7 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
         d_f = max(d, int(np.ceil(np.sqrt(seg.sum() / cfg.joint_family_unknowns))))
         seg_s, dolp_s, aolp_s, noise, opts = grid(d_f)
         if seg_s.sum() < 16:
-            return
+            return None
         cost = {}
         # (the two families are independent solves: in parallel too)
         fams = ("diffuse", "specular")
@@ -1175,11 +1197,9 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
             c0 += s0
             np.copyto(cand0, cand1, where=c0 < 0)
             np.copyto(phi[sb], cand0, where=seg[sb])
-        out[k] = res.misfit
+        return res.misfit
 
-    # segments are independent (each writes only its own pixels): one thread per core
-    _map_parallel(one, [k for k in range(1, int(labels.max()) + 1) if k in families])
-    return out
+    return one
 
 
 def _map_parallel(fn, items: list, *, call: bool = False) -> list:
