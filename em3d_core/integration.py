@@ -26,7 +26,8 @@ import numpy as np
 import scipy.fft as sfft
 from scipy.sparse.linalg import LinearOperator, cg
 
-__all__ = ["frankot_chellappa", "poisson_integrate", "PoissonSystem", "log_depth_gradients", "slope_gradients"]
+__all__ = ["frankot_chellappa", "poisson_integrate", "PoissonSystem", "log_depth_gradients",
+           "log_depth_gradients_of", "slope_gradients"]
 
 
 def slope_gradients(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -61,9 +62,16 @@ def log_depth_gradients(normals: np.ndarray, x: np.ndarray, y: np.ndarray, focal
     ``Z_u / Z = -n_x / (f n . (x, y, 1))`` and likewise for v.
     """
     n = np.asarray(normals, dtype=np.float64)
-    dot = n[..., 0] * x + n[..., 1] * y + n[..., 2]
+    return log_depth_gradients_of(n[..., 0], n[..., 1], n[..., 2], x, y, focal_px)
+
+
+def log_depth_gradients_of(nx: np.ndarray, ny: np.ndarray, nz: np.ndarray, x: np.ndarray, y: np.ndarray,
+                           focal_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`log_depth_gradients` of normals given as their three components (arrays of one shape:
+    contiguous components are cheaper than the (..., 3) layout's strided ones; the same values)."""
+    dot = nx * x + ny * y + nz
     dot = np.where(dot < -1e-3, dot, -1e-3)         # grazing views: bounded slopes
-    return -n[..., 0] / (focal_px * dot), -n[..., 1] / (focal_px * dot)
+    return -nx / (focal_px * dot), -ny / (focal_px * dot)
 
 
 # ---------------------------------------------------------------------------------- Frankot-Chellappa
@@ -204,6 +212,9 @@ class PoissonSystem:
         D = sparse.csr_matrix((np.concatenate([-np.ones(ne), np.ones(ne)]), (rows, np.concatenate([tails, heads]))),
                               shape=(ne, n))
         self._D = D
+        # D^T as CSR, built once: the right-hand side of every solve (the same sums, in the same order,
+        # as the CSC transpose view's product)
+        self._Dt = D.T.tocsr()
         self._we = we
         lam = np.broadcast_to(np.asarray(prior_weight, dtype=float), (h, w))[m] if n else np.zeros(0)
         self._lam = lam
@@ -230,8 +241,27 @@ class PoissonSystem:
         for (axis, _, _, _, _), (fa, fb) in zip(self._edges, self._ends):
             v = pf if axis == 1 else qf
             g.append(0.5 * (np.nan_to_num(v[fb]) + np.nan_to_num(v[fa])))     # mean of the two ends
-        g = np.concatenate(g)
-        b = self._D.T @ (self._we * g)
+        out[self.mask] = self._solve_edges(np.concatenate(g), prior)
+        return out
+
+    def solve_on_mask(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """:meth:`solve` without a prior from the gradients on the mask's pixels only.
+
+        ``p``, ``q`` : (n,) the gradients at the mask's pixels in row-major order (``p_full[mask]``).
+        Returns z (n,) in the same order: ``solve(p_full, q_full)[mask]``, bit for bit (the same
+        edge means, sums and solve), without the (H, W) gradient and result grids.
+        """
+        if not self.n:
+            return np.zeros(0)
+        pm = np.nan_to_num(np.asarray(p, dtype=np.float64))
+        qm = np.nan_to_num(np.asarray(q, dtype=np.float64))
+        g = [0.5 * ((pm if axis == 1 else qm)[j] + (pm if axis == 1 else qm)[i])
+             for axis, _, i, j, _ in self._edges]
+        return self._solve_edges(np.concatenate(g), None)
+
+    def _solve_edges(self, g: np.ndarray, prior: np.ndarray | None) -> np.ndarray:
+        """z on the mask's pixels from the edge gradients ``g`` (and the prior values)."""
+        b = self._Dt @ (self._we * g)
         if self.has_prior and prior is not None:
             b = b + self._lam * np.nan_to_num(np.asarray(prior, dtype=np.float64)[self.mask])
         z = self._lu.solve(b)
@@ -240,8 +270,7 @@ class PoissonSystem:
                 sums = np.bincount(self._comp, weights=z, minlength=self._ncomp + 1)
                 cnt = np.maximum(np.bincount(self._comp, minlength=self._ncomp + 1), 1)
                 z = z - (sums / cnt)[self._comp]
-        out[self.mask] = z
-        return out
+        return z
 
 
 def poisson_integrate(p: np.ndarray, q: np.ndarray, mask: np.ndarray | None = None, *,

@@ -35,7 +35,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.optimize import minimize_scalar
 
-from em3d_core.integration import PoissonSystem, log_depth_gradients
+from em3d_core.integration import PoissonSystem, log_depth_gradients_of
 from em3d_core.sfp import normals_from_angles, zenith_from_dolp_diffuse
 
 __all__ = ["fit_surface_index", "index_sensitivity", "fit_index_by_relief", "relief_misfit", "ReliefFit",
@@ -409,27 +409,30 @@ def polarization_relief(dolp: np.ndarray, phi: np.ndarray, mask: np.ndarray, x: 
     dolp = np.asarray(dolp, float)
     system = PoissonSystem(mask, weights=weights)
     _, (iy, ix) = ndimage.distance_transform_edt(~mask, return_indices=True)
-    # the integration reads the gradients on the solved cells only: the normals are evaluated there
+    # the integration reads the gradients on the solved cells only: the normals are evaluated there,
+    # component by component (the same values as the (N, 3) arithmetic), and the surface is gathered
+    # from the solved cells directly (each cell's nearest one: ``solve(p, q)[iy, ix]``)
     m = system.mask
+    near = system.idx[iy, ix].ravel()
     rays_m = rays[m]
     zero = np.zeros(rays_m.shape[0])
     e1 = normals_from_angles(zero + np.pi / 2, zero, view_dirs=rays_m)
     e2 = normals_from_angles(zero + np.pi / 2, zero + np.pi / 2, view_dirs=rays_m)
-    e3 = normals_from_angles(zero, zero, view_dirs=rays_m)
+    e3 = [np.ascontiguousarray(c) for c in normals_from_angles(zero, zero, view_dirs=rays_m).T]
     dolp_m, phi_m, x_m, y_m = dolp[m], phi[m], x[m], y[m]
 
     def make(shift: float) -> Callable[[float], np.ndarray]:
         a_vec = np.cos(phi_m + shift)[:, None] * e1 + np.sin(phi_m + shift)[:, None] * e2
+        a = [np.ascontiguousarray(c) for c in a_vec.T]
         memo: dict[float, np.ndarray] = {}
 
         def relief(n: float) -> np.ndarray:
             key = float(n)
             if key not in memo:
-                theta = zenith_from_dolp_diffuse(dolp_m, n)[:, None]
-                pm, qm = log_depth_gradients(np.sin(theta) * a_vec + np.cos(theta) * e3, x_m, y_m, focal_px)
-                p, q = np.zeros(m.shape), np.zeros(m.shape)
-                p[m], q[m] = pm, qm
-                memo[key] = average @ system.solve(p, q)[iy, ix].ravel()
+                theta = zenith_from_dolp_diffuse(dolp_m, n)
+                st, ct = np.sin(theta), np.cos(theta)
+                pm, qm = log_depth_gradients_of(*(st * a[k] + ct * e3[k] for k in range(3)), x_m, y_m, focal_px)
+                memo[key] = average @ system.solve_on_mask(pm, qm)[near]
             return memo[key]
         return relief
     return make

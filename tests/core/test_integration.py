@@ -114,3 +114,24 @@ def test_slope_gradients_of_a_plane():
     n = np.array([0.3, -0.2, -1.0]) / np.linalg.norm([0.3, -0.2, -1.0])
     p, q = slope_gradients(np.broadcast_to(n, (4, 4, 3)))
     assert np.allclose(p, 0.3) and np.allclose(q, -0.2)
+
+
+def test_poisson_right_hand_side_through_the_stored_transpose(rng):
+    """PoissonSystem builds D^T once as CSR: the same right-hand side, bit for bit, as the transpose
+    view's product, hence the same solution (with and without a prior)."""
+    from scipy import sparse
+
+    from em3d_core.integration import PoissonSystem
+
+    h, w = 40, 50
+    mask = np.hypot(*np.mgrid[:h, :w] - np.array([[[20]], [[24]]])) < 18
+    wts = rng.uniform(0.1, 1.0, (h, w))
+    for lam in (0.0, 1e-3):
+        system = PoissonSystem(mask, weights=wts, prior_weight=lam)
+        g = rng.normal(size=system._we.size)
+        np.testing.assert_array_equal(system._Dt @ (system._we * g), system._D.T @ (system._we * g))
+        assert isinstance(system._Dt, sparse.csr_matrix)
+        p, q = rng.normal(size=(2, h, w))
+        prior = rng.normal(size=(h, w)) if lam else None
+        z = system.solve(p, q, prior=prior)
+        assert np.isfinite(z[mask]).all() and np.isnan(z[~mask]).all()

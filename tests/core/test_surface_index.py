@@ -170,3 +170,41 @@ def test_relief_fit_does_not_claim_an_index_across_a_depth_step(rng):
     relief = polarization_relief(dolp, pr["phi"], mask, pr["x"], pr["y"], pr["rays"], pr["f"], avg)(0.0)
     fit = fit_relief_index(relief, target, ns_min=1.2, ns_max=2.5, correlation=window_correlation(WINDOW_PX, STRIDE_PX))
     assert not fit.determined, fit
+
+
+def test_polarization_relief_equals_the_straightforward_integration(rng):
+    """The relief model's fast path (normals and gradients component by component on the solved cells,
+    :meth:`PoissonSystem.solve_on_mask`, the surface gathered from the solved cells) gives bit for bit
+    the relief of the plain computation: (N, 3) normals, full-grid gradients, ``solve(p, q)[iy, ix]``."""
+    from scipy import ndimage
+
+    from em3d_core.integration import PoissonSystem, log_depth_gradients
+    from em3d_core.sfp import normals_from_angles, zenith_from_dolp_diffuse
+    from em3d_core.surface_index import polarization_relief, window_average_matrix
+
+    pr = _sphere_relief(rng, n_true=1.5, radius_m=0.06, front_m=0.9, cell_px=16, cue_noise_rel=0.001)
+    mask = ndimage.binary_erosion(pr["mask"], iterations=2)
+    dolp = np.clip(np.nan_to_num(pr["dolp"]), 0, 1)
+    avg = window_average_matrix(pr["rv"], pr["ru"], mask.shape, window_px=WINDOW_PX, spacing_px=16)
+    wts = rng.uniform(0.2, 1.0, mask.shape)
+    make = polarization_relief(dolp, pr["phi"], mask, pr["x"], pr["y"], pr["rays"], pr["f"], avg, weights=wts)
+
+    system = PoissonSystem(mask, weights=wts)
+    _, (iy, ix) = ndimage.distance_transform_edt(~mask, return_indices=True)
+    rays_m = pr["rays"][mask]
+    zero = np.zeros(rays_m.shape[0])
+    e1 = normals_from_angles(zero + np.pi / 2, zero, view_dirs=rays_m)
+    e2 = normals_from_angles(zero + np.pi / 2, zero + np.pi / 2, view_dirs=rays_m)
+    e3 = normals_from_angles(zero, zero, view_dirs=rays_m)
+    for shift in (0.0, np.pi / 2):
+        relief = make(shift)
+        a_vec = np.cos(pr["phi"][mask] + shift)[:, None] * e1 + np.sin(pr["phi"][mask] + shift)[:, None] * e2
+        for n in (1.3, 1.5, 1.9):
+            theta = zenith_from_dolp_diffuse(dolp[mask], n)[:, None]
+            pm, qm = log_depth_gradients(np.sin(theta) * a_vec + np.cos(theta) * e3, pr["x"][mask], pr["y"][mask],
+                                         pr["f"])
+            p, q = np.zeros(mask.shape), np.zeros(mask.shape)
+            p[mask], q[mask] = pm, qm
+            z = system.solve(p, q)
+            np.testing.assert_array_equal(system.solve_on_mask(pm, qm), z[mask])
+            np.testing.assert_array_equal(relief(n), avg @ z[iy, ix].ravel())
