@@ -74,7 +74,7 @@ from scipy import ndimage
 
 from em3d_core import stokes as st
 from em3d_core.camera import Camera, Reconstruction
-from em3d_core.completion import complete_depth, reject_far_from_median, reject_outliers
+from em3d_core.completion import complete_depth, median_inplace, reject_far_from_median, reject_outliers
 from em3d_core.continuity import Continuity, block_share, dolp_continuity
 from em3d_core.depth_cue import DepthCue, diffraction_depth, s0_sliding_sum
 from em3d_core.disambiguation import (choose_family, depth_normals, reference_angles, reference_vector,
@@ -682,7 +682,7 @@ def _edge_strength(dolp: np.ndarray, s0: np.ndarray, signal: np.ndarray) -> np.n
 
     def scaled(img: np.ndarray) -> np.ndarray:
         g = ndimage.gaussian_gradient_magnitude(img, 2.0)
-        scale = float(np.median(g[signal])) if signal.any() else 1.0
+        scale = float(median_inplace(g[signal])) if signal.any() else 1.0
         g /= np.float32(scale if scale > 0 else 1.0)
         return g
 

@@ -35,6 +35,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.optimize import minimize_scalar
 
+from em3d_core.completion import median_inplace
 from em3d_core.integration import PoissonSystem, log_depth_gradients_of
 from em3d_core.sfp import normals_from_angles, zenith_from_dolp_diffuse
 
@@ -235,7 +236,9 @@ def stokes_noise_sigma(q: np.ndarray, u: np.ndarray, mask: np.ndarray, *, smooth
         return float("nan")
     inner = inner[::max(1, inner.size // _MAX_SAMPLES)]         # the MAD needs no more samples
     r = np.concatenate([hp(np.where(m, q, 0.0)).ravel()[inner], hp(np.where(m, u, 0.0)).ravel()[inner]])
-    return gain * 1.4826 * float(np.median(np.abs(r - np.median(r))))
+    # (the medians reorder r, a temporary: the deviations are the same values in another order)
+    med = median_inplace(r)
+    return gain * 1.4826 * float(median_inplace(np.abs(r - med)))
 
 
 def debias_dolp(dolp: np.ndarray, sigma: float, *, mask: np.ndarray | None = None, size: int = 1) -> np.ndarray:

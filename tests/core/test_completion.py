@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from em3d_core.completion import complete_depth, fill_voids, reject_far_from_median, reject_outliers
 
@@ -58,3 +59,23 @@ def test_nanmedian_without_warnings_equals_numpy(rng):
         warnings.simplefilter("ignore", RuntimeWarning)
         ref = np.nanmedian(a, axis=0)
     np.testing.assert_array_equal(_nanmedian0(a), ref)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("n", [1, 2, 7, 8, 10001, 10000])
+def test_median_inplace_is_np_median(rng, dtype, n):
+    """The one-partition median gives np.median's value and type bit for bit (odd and even sizes,
+    ties, NaN), reordering only its argument."""
+    from em3d_core.completion import median_inplace
+
+    x = rng.gamma(2.0, size=n).astype(dtype)
+    x[: n // 3] = x[0]                                    # ties
+    got = median_inplace(x.copy())
+    want = np.median(x)
+    assert got == want and type(got) is type(want)
+    y = x.copy()
+    y[n // 2] = np.nan
+    assert np.isnan(median_inplace(y.copy())) and np.isnan(np.median(y))
+    z = x.copy()
+    median_inplace(z)
+    np.testing.assert_array_equal(np.sort(z), np.sort(x))
