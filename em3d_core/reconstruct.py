@@ -808,7 +808,9 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     # 4 ---------------------------------------------------------------- completion per segment
     completed = np.full(shape, np.nan)
     seg_windows: dict[int, int] = {}
-    for k in range(1, n_seg + 1):
+
+    def complete(k: int) -> None:
+        """Segment k's completed depth (writes only its pixels of ``completed``) and window count."""
         seg = labels == k
         region_cells = _cell_fractions(seg, cue, b, 0.25) > 0.5          # window centre in the segment
         vals = cue.depth_m.copy()
@@ -826,49 +828,73 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             # as a constant depth; flagged by raw_depth_windows = 0 in the result
             cand = region_cells & np.isfinite(cue.raw_depth_m) & (cue.texture_snr >= cfg.min_texture_snr)
             if not cand.any():
-                continue
+                return
             top = cue.confidence >= 0.85 * np.max(cue.confidence[cand])
             z0 = float(np.median(cue.raw_depth_m[cand & top]))
             completed[seg] = z0
-            continue
+            return
         filled = complete_depth(vals, region_cells, sigma=cfg.completion_sigma_px)
         # extend beyond the segment's cells (nearest) so that interpolation at its border stays its own
         ok = np.isfinite(filled)
         _, (iy, ix) = ndimage.distance_transform_edt(~ok, return_indices=True)
         _fill_box(completed, seg, filled[iy, ix], rv, ru)
+
+    _map_parallel(complete, list(range(1, n_seg + 1)))      # segments are independent
     lap("completion")
 
     # 5 ---------------------------------------------------------------- normals of the depth, azimuth
-    # (improved: each segment's azimuth solve and then, on the same thread, its relief fit of stage 6:
-    # a segment's fit waits only for its own azimuths, not for the largest segment's joint solve)
+    # (improved: each segment's joint solve and then, on the same thread, its relief fit of stage 6 --
+    # a segment's fit waits only for its own azimuths -- beside the depth-referenced choice, which
+    # only the segments without a joint solve need)
     joint: dict[int, float] = {}
     relief: dict[int, tuple] = {}
     if improved:
         pol_vec = pol.pol_vec
-        phi, families, theta_diff, phi_diff, relax = _disambiguate_improved(aolp, dolp, labels, completed, camera,
-                                                                            b, cfg, cue.stride_px, pol_vec=pol_vec)
-        solve_joint = (_joint_solver(aolp, dolp, labels, phi, families, cue, camera, b, cfg, pol_vec=pol_vec)
-                       if cfg.joint_azimuth else None)
+        phi = np.full(shape, np.nan)
+        members = [k for k in range(1, n_seg + 1) if np.any((labels == k) & np.isfinite(completed))]
+        joint_families: dict[int, tuple[str, float]] = {}
+        solve_joint = (_joint_solver(aolp, dolp, labels, phi, joint_families, set(members), cue, camera, b, cfg,
+                                     pol_vec=pol_vec) if cfg.joint_azimuth else None)
+        ref: list = []
 
-        def azimuth_and_index(k: int) -> tuple[float | None, tuple, float]:
-            """Segment k's joint solve (else its relaxed choice) and relief fit; the solve's time (s)."""
-            t0 = time.perf_counter()
-            misfit = solve_joint(k) if solve_joint is not None else None
-            if misfit is None:           # the joint solve's segments need no relaxation
-                relax(k)
-            t_az = time.perf_counter() - t0
-            return misfit, _relief_index(k, labels, dolp, phi, cue, camera, b, cfg,
-                                         hypotheses=HYPOTHESES[:1] if misfit is not None else HYPOTHESES), t_az
+        def reference() -> tuple[None, None, float]:
+            """The depth-referenced family and relaxation (:func:`_disambiguate_improved`); its end."""
+            ref.extend(_disambiguate_improved(aolp, dolp, labels, completed, camera, b, cfg, cue.stride_px,
+                                              pol_vec=pol_vec, phi=phi, members=members))
+            return None, None, time.perf_counter()
 
-        # segments are independent (each writes only its own pixels of phi and its own families entry)
-        fitted = [k for k in range(1, n_seg + 1) if k in families]
-        t_fan = time.perf_counter()
-        per_seg = _map_parallel(azimuth_and_index, fitted)
-        for k, (misfit, fit, _) in zip(fitted, per_seg):
+        def joint_and_index(k: int) -> tuple[float | None, tuple | None, float]:
+            """Segment k's joint solve (writes its pixels of phi) and, if solved, its relief fit; the
+            solve's end."""
+            misfit = solve_joint(k)
+            t_end = time.perf_counter()
+            fit = (_relief_index(k, labels, dolp, phi, cue, camera, b, cfg, hypotheses=HYPOTHESES[:1])
+                   if misfit is not None else None)
+            return misfit, fit, t_end
+
+        # segments are independent (each writes only its own pixels of phi and its own families entry);
+        # the largest segment (label 1) first: its solve and fit are the longest
+        chains = [(lambda k=k: joint_and_index(k)) for k in members] if solve_joint is not None else []
+        done = _map_parallel(lambda job: job(), chains[:1] + [reference] + chains[1:])
+        done = done[1:2] + done[:1] + done[2:]                       # reference first, then the members
+        _, families, theta_diff, phi_diff, relax = ref
+        families.update(joint_families)
+        for k, (misfit, fit, _) in zip(members, done[1:]):
             if misfit is not None:
-                joint[k] = misfit
+                joint[k], relief[k] = misfit, fit
+        t_solved = max(r[2] for r in done) - clock[0]
+
+        def relax_and_index(k: int) -> tuple[tuple, float]:
+            """Segment k's relaxed choice (no joint solve) and relief fit; the relaxation's time."""
+            t0 = time.perf_counter()
+            relax(k)
+            t_relax = time.perf_counter() - t0
+            return _relief_index(k, labels, dolp, phi, cue, camera, b, cfg, hypotheses=HYPOTHESES), t_relax
+
+        rest = [k for k in members if k not in joint]
+        for k, (fit, _) in zip(rest, rest_out := _map_parallel(relax_and_index, rest)):
             relief[k] = fit
-        t_azimuth = (t_fan - clock[0]) + max((r[2] for r in per_seg), default=0.0)
+        t_azimuth = t_solved + max((r[1] for r in rest_out), default=0.0)
     else:
         n_diff = depth_normals(completed, x, y)
         theta_diff, phi_diff = reference_angles(n_diff, rays)
@@ -991,7 +1017,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
 
 def _disambiguate_improved(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, completed: np.ndarray,
                            camera: Camera, b: int, cfg: Reconstruction, stride_px: int,
-                           pol_vec: tuple[np.ndarray, np.ndarray] | None = None):
+                           pol_vec: tuple[np.ndarray, np.ndarray] | None = None, phi: np.ndarray | None = None,
+                           members: list[int] | None = None):
     """Azimuth per pixel (family per segment, smoothed depth reference, DoLP-weighted relaxation).
 
     The smooth fields (depth normals, reference vector, relaxation averages) live on a grid
@@ -1003,7 +1030,8 @@ def _disambiguate_improved(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarra
     phi (h, w), all NaN until ``relax(k)`` fills segment k; families {label: (family, score)};
     theta_diff and phi_diff (h, w, nearest-upsampled); ``relax``, the relaxation of one segment
     (deferred: a segment the joint solve takes over needs none). ``pol_vec``: :func:`_dolp_vector`
-    of (dolp, aolp) if already computed.
+    of (dolp, aolp) if already computed; ``phi``: the (h, w) array ``relax`` writes (else a new one);
+    ``members``: the segments with a completed depth, if already known (the others get no family).
     """
     from em3d_core.continuity import block_mean
     from em3d_core.sfp import azimuth_candidates
@@ -1020,12 +1048,12 @@ def _disambiguate_improved(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarra
     sigma_ref = max(1.5, stride_px / (b * c))
     sigma_relax = max(1.0, stride_px / (4 * b * c))
     noise = 0.005
-    phi = np.full((h, w), np.nan)
+    phi = np.full((h, w), np.nan) if phi is None else phi
     families: dict[int, tuple[str, float]] = {}
     seg_cs: dict[int, np.ndarray] = {}
     for k in range(1, int(labels.max()) + 1):
         seg = labels == k
-        if not np.any(seg & np.isfinite(completed)):
+        if not (k in members if members is not None else np.any(seg & np.isfinite(completed))):
             continue
         seg_c = block_share(seg, c) > 0.5
         wfam = np.where(seg_c & (dolp_c > cfg.min_dolp), np.sin(np.nan_to_num(td_c)) ** 2, 0.0)
@@ -1082,8 +1110,8 @@ def _prior_windows(seg: np.ndarray, cue: DepthCue, b: int, cfg: Reconstruction
 
 
 def _joint_solver(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: np.ndarray,
-                  families: dict[int, tuple[str, float]], cue: DepthCue, camera: Camera, b: int,
-                  cfg: Reconstruction, pol_vec: tuple[np.ndarray, np.ndarray] | None = None):
+                  families: dict[int, tuple[str, float]], members: set[int], cue: DepthCue, camera: Camera,
+                  b: int, cfg: Reconstruction, pol_vec: tuple[np.ndarray, np.ndarray] | None = None):
     """Azimuth sign per segment from the joint polarization / cue-depth solve (improved method).
 
     For each segment with at least ``min_joint_windows`` cue windows on it, the log depth and the
@@ -1094,9 +1122,9 @@ def _joint_solver(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: n
 
     Returns
     -------
-    ``solve(k)``: the joint solve of segment k, which updates ``phi`` on the segment's pixels and
-    ``families[k]`` in place and returns the prior misfit, or None where the segment is not so solved
-    (it keeps the step-5 choice). Segments are independent: ``solve`` may run on several threads at
+    ``solve(k)``: the joint solve of segment k (one of ``members``, the segments with a completed
+    depth), which updates ``phi`` on the segment's pixels and sets ``families[k]`` (family, score) and
+    returns the prior misfit, or None where the segment is not so solved (it keeps the step-5 choice). Segments are independent: ``solve`` may run on several threads at
     once (each writes only its own pixels and entry). ``pol_vec``: :func:`_dolp_vector` of (dolp,
     aolp) if already computed.
     """
@@ -1117,7 +1145,7 @@ def _joint_solver(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: n
 
     def one(k: int) -> float | None:
         """The joint solve of segment k (writes phi on its pixels and families[k]): its prior misfit."""
-        if k not in families:
+        if k not in members:
             return None
         seg = (labels == k) & np.isfinite(dolp) & np.isfinite(aolp)
         gi, gj, zc = _prior_windows(seg, cue, b, cfg)
@@ -1279,9 +1307,11 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
         d32 = np.asarray(dolp[bx], dtype=np.float32)
         return (d32 * c2, d32 * s2) + _cos_sin32(phi[bx])
 
-    seg_s, (qs, us, cx, cy) = _seg_means(seg, d, stokes_and_direction)
+    # the block means and the noise level are independent: side by side (the largest segment's fit
+    # ends the stage, when the other segments' threads have finished)
+    (seg_s, (qs, us, cx, cy)), noise = _map_parallel(lambda job: job(), [
+        lambda: _seg_means(seg, d, stokes_and_direction), lambda: _stokes_noise(seg, dolp, phi, cfg, b, block=d)])
     seg_s = seg_s > 0.99
-    noise = _stokes_noise(seg, dolp, phi, cfg, b, block=d)
     dolp_s = debias_dolp(np.hypot(qs, us), noise, mask=seg_s, size=3)
     phi_s = np.arctan2(cy, cx)
     seg_s &= np.isfinite(dolp_s) & np.isfinite(phi_s)
