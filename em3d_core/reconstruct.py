@@ -191,18 +191,20 @@ def check_frame(raw: np.ndarray, camera: Camera, *, path: str | None = None) -> 
 
 
 # ------------------------------------------------------------------------------------------ helpers
-def _grid_rays(camera: Camera, shape: tuple[int, int], binning: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _grid_rays(camera: Camera, shape: tuple[int, int], binning: int, *, rows: slice | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Normalized coordinates x, y (h, w) of the working-grid pixel centres and unit rays (h, w, 3).
 
     The rays are a (h, w, 3) view of a (3, h, w) array: each component is contiguous (the per-pixel
     arithmetic on them runs on whole planes). Same values as ``stack([x, y, 1]) / norm``.
+    ``rows``: only those rows of the grid (the same values as the full grid's rows).
     """
     cu, cv = camera.principal_point_px
     f = camera.focal_px
     off = (binning - 1) / 2
     u = (binning * np.arange(shape[1]) + off - cu) / f
     v = (binning * np.arange(shape[0]) + off - cv) / f
-    x, y = np.meshgrid(u, v)
+    x, y = np.meshgrid(u, v if rows is None else v[rows])
     planes = np.empty((3,) + x.shape)
     nrm = np.sqrt(x * x + y * y + 1.0)          # np.linalg.norm's sum order: same bits
     np.divide(x, nrm, out=planes[0])
@@ -264,18 +266,21 @@ def _seg_means(seg: np.ndarray, d: int, make) -> tuple[np.ndarray, tuple[np.ndar
     return share, tuple(means)
 
 
-def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray, *, strip_rows: int = 64) -> np.ndarray:
+def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays, *, strip_rows: int = 64) -> np.ndarray:
     """``sfp.normals_from_angles(theta, phi, view_dirs=rays)``, NaN angles taken as 0.
 
     Component by component on contiguous planes, in strips of ``strip_rows`` rows (the temporaries
     stay in cache and never need fresh pages; only the (h, w, 3) output is full size), the sines
-    and cosines in float32 (:func:`_cos_sin32`): the same normals to ~1e-7.
+    and cosines in float32 (:func:`_cos_sin32`): the same normals to ~1e-7. ``rays``: (h, w, 3)
+    unit rays, or a function of a row slice giving those rows' rays (built strip by strip: no
+    full-grid ray array).
     """
     out = np.empty(np.shape(theta) + (3,))
 
     def strip(r0: int) -> None:
-        sl = slice(r0, r0 + strip_rows)
-        _normals_strip(np.nan_to_num(theta[sl]), np.nan_to_num(phi[sl]), rays[sl], out[sl])
+        sl = slice(r0, min(r0 + strip_rows, out.shape[0]))
+        _normals_strip(np.nan_to_num(theta[sl]), np.nan_to_num(phi[sl]), rays(sl) if callable(rays) else rays[sl],
+                       out[sl])
 
     _map_parallel(strip, list(range(0, out.shape[0], strip_rows)))      # disjoint rows
     return out
@@ -375,9 +380,9 @@ class _PolarBranch:
     aolp: np.ndarray
     binning: int
     signal: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    rays: np.ndarray
+    x: np.ndarray | None                # coordinates and rays of the working grid (paper method only)
+    y: np.ndarray | None
+    rays: np.ndarray | None
     theta_raw: np.ndarray
     continuity: Continuity
     factor: int                         # the continuity test's downsampling of the working grid
@@ -399,7 +404,9 @@ def _polarization_branch(raw: np.ndarray, camera: Camera, method: str, cfg: Reco
     shape = dolp.shape
     level = float(np.percentile(s0[::4, ::4], 99.9))
     signal = (s0 > cfg.dark_fraction * level) & ~sat & np.isfinite(dolp)
-    x, y, rays = _grid_rays(camera, shape, b)
+    # the paper method's depth normals need the full-grid coordinates and rays; the improved method's
+    # normals build their rays strip by strip
+    x, y, rays = _grid_rays(camera, shape, b) if method == "paper" else (None, None, None)
     theta_raw = np.empty(shape)
     _zenith_into(theta_raw, dolp, cfg.initial_ns)
     t1 = time.perf_counter()
@@ -964,7 +971,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             nk = cfg.initial_ns
         ns[k] = cfg.initial_ns if k in unresolved else nk
         _zenith_into(theta, dolp_z, cfg.initial_ns if k in unresolved else nk, seg)
-    normals = _normals_about_rays(theta, phi, rays)
+    normals = _normals_about_rays(theta, phi, rays if rays is not None else
+                                  (lambda rows: _grid_rays(camera, shape, b, rows=rows)[2]))
     have = np.isfinite(theta) & np.isfinite(phi)
     if not have.all():
         normals[~have] = np.nan
@@ -974,7 +982,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     depth = np.full(shape, np.nan)
     solvable = have & np.isfinite(completed)
     if improved and solvable.any():
-        lam = np.full(shape, cfg.prior_weight)
+        lam = np.broadcast_to(float(cfg.prior_weight), shape)      # (read at the solve grid's cells only)
         depth = _integrate_improved(normals, completed, labels, solvable, camera, b, cfg, lam)
         if cue_level is not None:
             depth = _relevel(depth, labels, cue_level, b, cfg)
