@@ -970,7 +970,11 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         if not np.isfinite(nk):
             nk = cfg.initial_ns
         ns[k] = cfg.initial_ns if k in unresolved else nk
-        _zenith_into(theta, dolp_z, cfg.initial_ns if k in unresolved else nk, seg)
+        n_use = cfg.initial_ns if k in unresolved else nk
+        if dolp_z is dolp and n_use == cfg.initial_ns:
+            np.copyto(theta, theta_raw, where=seg)      # stage 1's zeniths are those of the initial index
+        else:
+            _zenith_into(theta, dolp_z, n_use, seg)
     normals = _normals_about_rays(theta, phi, rays if rays is not None else
                                   (lambda rows: _grid_rays(camera, shape, b, rows=rows)[2]))
     have = np.isfinite(theta) & np.isfinite(phi)

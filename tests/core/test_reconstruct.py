@@ -258,3 +258,22 @@ def test_pooled_cue_level_keeps_the_shape_and_sets_a_closer_level(contrast):
     bias_plain = abs(np.mean(plain.depth[ok] - zt[ok]))
     bias_pooled = abs(np.mean(pooled.depth[ok] - zt[ok]))
     assert bias_pooled < bias_plain and bias_pooled / np.mean(zt[ok]) < 0.001
+
+
+def test_zeniths_and_normals_are_the_straightforward_ones(sphere):
+    """Each segment's zeniths are Eq. 2's of the DoLP at the index it is given (the assumed one where
+    the fit is undetermined, when stage 1's raw zeniths are reused), and the normals those of
+    (theta, phi) about each pixel's ray (built strip by strip, rays included)."""
+    from em3d_core import reconstruct as R
+    from em3d_core.sfp import normals_from_angles, zenith_from_dolp_diffuse
+
+    cam, sc, res = sphere
+    dolp, theta, phi = res.maps["dolp"], res.maps["theta"], res.maps["phi"]
+    for s in res.segments:
+        seg = res.labels == s.label
+        want = zenith_from_dolp_diffuse(np.clip(dolp[seg], 0, 1), s.n_s)
+        np.testing.assert_array_equal(theta[seg], want)
+    _, _, rays = R._grid_rays(cam, theta.shape, res.binning)
+    ok = np.isfinite(theta) & np.isfinite(phi)
+    np.testing.assert_allclose(res.normals[ok], normals_from_angles(theta[ok], phi[ok], view_dirs=rays[ok]),
+                               atol=1e-6)
