@@ -60,7 +60,10 @@ up to :func:`em3d_core.runtime.max_threads` threads, with the results of the ser
 cue (stage 2, which reads only the raw frame) runs beside the polarimetry and the cue-independent
 part of stage 3 (DoLP continuity test, watershed edge map): the times of stages 1-3 in
 :attr:`ReconstructionResult.timings_s` then overlap (their sum exceeds the elapsed time; ``total``
-is the elapsed time).
+is the elapsed time). Each segment's joint solve and its relief fit run as one chain (largest segment
+first) beside the other segments' chains and the depth-referenced choice of step 5; the stage time
+of the disambiguation ends with the slowest azimuth solve, the rest of the chains counts as the
+surface index.
 """
 from __future__ import annotations
 
