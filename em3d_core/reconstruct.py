@@ -1318,9 +1318,11 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     # normalized Stokes (q, u) averaged before the magnitude, then debiased for noise (the magnitude of
     # noisy components is biased up: a frontal apex would look 20-30 deg steep)
     def stokes_and_direction(bx):
-        c2, s2 = _cos_sin32(2 * phi[bx])
+        # float32(2 phi) is 2 float32(phi) exactly: the doubling in float32, on the one conversion
+        p32 = np.asarray(phi[bx], dtype=np.float32)
+        c2, s2 = _cos_sin32(p32 * np.float32(2))
         d32 = np.asarray(dolp[bx], dtype=np.float32)
-        return (d32 * c2, d32 * s2) + _cos_sin32(phi[bx])
+        return (d32 * c2, d32 * s2) + _cos_sin32(p32)
 
     # the block means and the noise level are independent: side by side (the largest segment's fit
     # ends the stage, when the other segments' threads have finished)
@@ -1463,13 +1465,20 @@ def _integrate_improved(normals, completed, labels, solvable, camera: Camera, b:
             with np.errstate(invalid="ignore", divide="ignore"):
                 return np.where(cnt > 0, _block_sum(np.where(sol, a, 0.0), d) / np.maximum(cnt, 1), np.nan)
 
-        n_s = np.stack([mean_on_solvable(normals[crop][..., i]) for i in range(3)], axis=-1)
+        def log_prior() -> np.ndarray:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                return mean_on_solvable(np.log(np.where(sol, completed[crop], 1.0)))
+
+        def purity() -> np.ndarray:
+            """Block labels must be pure: 99 % of the block carries the label of its centre pixel."""
+            same = labels[crop].reshape(hs, d, ws, d) == lab_s[:, None, :, None]
+            return _block_sum(same.reshape(hs * d, ws * d).view(np.uint8), d) / (d * d) >= 0.99
+
+        # the five full-grid reductions are independent: side by side
+        *comps, prior_s, pure = _map_parallel(lambda job: job(), [
+            *[(lambda i=i: mean_on_solvable(normals[crop][..., i])) for i in range(3)], log_prior, purity])
+        n_s = np.stack(comps, axis=-1)
         n_s /= np.linalg.norm(n_s, axis=-1, keepdims=True)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            prior_s = mean_on_solvable(np.log(np.where(sol, completed[crop], 1.0)))
-        # block labels must be pure: 99 % of the block carries the label of its centre pixel
-        same = labels[crop].reshape(hs, d, ws, d) == lab_s[:, None, :, None]
-        pure = _block_sum(same.reshape(hs * d, ws * d).view(np.uint8), d) / (d * d) >= 0.99
         ok_s &= pure & (lab_s > 0)
     else:
         lab_s, ok_s, n_s = labels, solvable & (labels > 0), normals
