@@ -70,7 +70,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from scipy import ndimage
@@ -269,7 +269,8 @@ def _seg_means(seg: np.ndarray, d: int, make) -> tuple[np.ndarray, tuple[np.ndar
     return share, tuple(means)
 
 
-def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays, *, strip_rows: int = 64) -> np.ndarray:
+def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray | Callable[[slice], np.ndarray], *,
+                        strip_rows: int = 64) -> np.ndarray:
     """``sfp.normals_from_angles(theta, phi, view_dirs=rays)``, NaN angles taken as 0.
 
     Component by component on contiguous planes, in strips of ``strip_rows`` rows (the temporaries
@@ -398,9 +399,9 @@ class _PolarBranch:
 def _polarization_branch(raw: np.ndarray, camera: Camera, method: str, cfg: Reconstruction, *,
                          edges: bool, pol_vec: bool) -> _PolarBranch:
     """Stage 1 and the parts of stage 3 that need no depth cue: Stokes, DoLP, AoLP, signal mask, rays
-    and raw zenith; the DoLP continuity test (``dcd_downsample`` sensor pixels per block); with ``edges`` the watershed's
-    edge map (:func:`_edge_strength`; used only when the cue finds several depth levels, but built
-    here, beside the cue, where it costs no wall time on a machine with a core to spare); with
+    (paper method) and raw zenith; the DoLP continuity test (``dcd_downsample`` sensor pixels per
+    block); with ``edges`` the watershed's edge map (:func:`_edge_strength`; used only when the cue
+    finds several depth levels, but built here, beside the cue, where a free core hides it); with
     ``pol_vec`` :func:`_dolp_vector` of (DoLP, AoLP). Runs beside :func:`_cue_branch`; times in s."""
     t0 = time.perf_counter()
     s0, dolp, aolp, b, sat = _polarization(raw, camera, method, cfg)
@@ -1139,9 +1140,10 @@ def _joint_solver(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: n
     -------
     ``solve(k)``: the joint solve of segment k (one of ``members``, the segments with a completed
     depth), which updates ``phi`` on the segment's pixels and sets ``families[k]`` (family, score) and
-    returns the prior misfit, or None where the segment is not so solved (it keeps the step-5 choice). Segments are independent: ``solve`` may run on several threads at
-    once (each writes only its own pixels and entry). ``pol_vec``: :func:`_dolp_vector` of (dolp,
-    aolp) if already computed.
+    returns the prior misfit, or None where the segment is not so solved (it keeps the step-5
+    choice). Segments are independent: ``solve`` may run on several threads at once (each writes
+    only its own pixels and entry). ``pol_vec``: :func:`_dolp_vector` of (dolp, aolp) if already
+    computed.
     """
     from em3d_core.continuity import block_mean
     from em3d_core.polarization_depth import (dolp_noise_floor, dolp_reliability, reference_field,
