@@ -22,6 +22,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Iterable
 
@@ -44,19 +45,58 @@ def max_threads() -> int:
     return max(1, os.cpu_count() or 1)
 
 
+#: work items of map_parallel running now (a thread waiting for its own nested fan-out does not count)
+_running = 0
+_running_lock = threading.Lock()
+_local = threading.local()
+
+
+def _add_running(k: int) -> None:
+    global _running
+    with _running_lock:
+        _running += k
+
+
 def map_parallel(fn: Callable[[Any], Any], items: Iterable[Any], *, threads: int | None = None) -> list:
     """``[fn(x) for x in items]``, on up to ``threads`` threads (default :func:`max_threads`).
 
     For independent pieces of work that spend their time in numpy, scipy and the FFTs, which release
     the GIL (window batches, row strips, per-segment solves, separate filters). Each piece must write
     only its own part of any shared output, so that the results are those of the serial loop.
+
+    Nested fan-outs share the cores: a call made inside another's work item gets at most the
+    threads that :func:`max_threads` leaves beside the items running at the moment of the call (its
+    own included, as it waits), so that two branches of work side by side do not each start a
+    thread per core (more runnable threads than cores only add switching, GIL hand-offs and cache
+    misses; on the speed frame ~0.05-0.1 s of CPU). The share is fixed when the call starts (an
+    item that ends later does not lend its core to a running nested call). The number of threads
+    never changes the results.
     """
     items = list(items)
     n = min(max_threads() if threads is None else max(1, int(threads)), len(items))
+    nested = getattr(_local, "worker", False)
+    if n > 1 and nested:
+        with _running_lock:
+            n = min(n, max(1, max_threads() - _running + 1))
     if n <= 1:
         return [fn(x) for x in items]
-    with ThreadPoolExecutor(n) as pool:
-        return list(pool.map(fn, items))
+
+    def run(x: Any) -> Any:
+        _local.worker = True
+        _add_running(1)
+        try:
+            return fn(x)
+        finally:
+            _add_running(-1)
+
+    if nested:
+        _add_running(-1)            # this item waits for its nested ones
+    try:
+        with ThreadPoolExecutor(n) as pool:
+            return list(pool.map(run, items))
+    finally:
+        if nested:
+            _add_running(1)
 
 
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -2, -3, -4, -8
