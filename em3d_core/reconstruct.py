@@ -57,21 +57,28 @@ Speed (``python -m benchmark.speed_reconstruct``). Per-pixel full-grid arithmeti
 pages are expensive in the project's VMs, see :mod:`em3d_core.runtime`); sines and cosines of
 float32 data (AoLP, DoLP) in float32; independent work (depth-cue window batches, the segments of
 the joint solve and of the relief fit, the joint solve's two families, separate filters, strips) on
-up to :func:`em3d_core.runtime.max_threads` threads, with the results of the serial loop.
+up to :func:`em3d_core.runtime.max_threads` threads, with the results of the serial loop. The depth
+cue (stage 2, which reads only the raw frame) runs beside the polarimetry and the cue-independent
+part of stage 3 (DoLP continuity test, watershed edge map): the times of stages 1-3 in
+:attr:`ReconstructionResult.timings_s` then overlap (their sum exceeds the elapsed time; ``total``
+is the elapsed time). Each segment's joint solve and its relief fit run as one chain (largest segment
+first) beside the other segments' chains and the depth-referenced choice of step 5; the stage time
+of the disambiguation ends with the slowest azimuth solve, the rest of the chains counts as the
+surface index.
 """
 from __future__ import annotations
 
 import dataclasses
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from scipy import ndimage
 
 from em3d_core import stokes as st
 from em3d_core.camera import Camera, Reconstruction
-from em3d_core.completion import complete_depth, reject_far_from_median, reject_outliers
+from em3d_core.completion import complete_depth, median_inplace, reject_far_from_median, reject_outliers
 from em3d_core.continuity import Continuity, block_share, dolp_continuity
 from em3d_core.depth_cue import DepthCue, diffraction_depth, s0_sliding_sum
 from em3d_core.disambiguation import (choose_family, depth_normals, reference_angles, reference_vector,
@@ -124,7 +131,8 @@ class ReconstructionResult:
     segments : per-segment results.
     dcd : int, discontinuity of DoLP (paper's DCD) and ``continuous`` its verdict.
     coverage : share of depth-cue windows with a raw depth (over windows with signal).
-    timings_s : seconds per stage (:data:`STAGES`) and ``total``.
+    timings_s : seconds per stage (:data:`STAGES`; stages 1-3 overlap, see the module docstring) and
+        ``total`` (elapsed).
     maps : intermediate maps for figures (DoLP, AoLP, raw zenith/azimuth, raw depth, GDOLP, completed
         depth, corrected zenith/azimuth).
     method, binning, settings : what produced it.
@@ -187,18 +195,20 @@ def check_frame(raw: np.ndarray, camera: Camera, *, path: str | None = None) -> 
 
 
 # ------------------------------------------------------------------------------------------ helpers
-def _grid_rays(camera: Camera, shape: tuple[int, int], binning: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _grid_rays(camera: Camera, shape: tuple[int, int], binning: int, *, rows: slice | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Normalized coordinates x, y (h, w) of the working-grid pixel centres and unit rays (h, w, 3).
 
     The rays are a (h, w, 3) view of a (3, h, w) array: each component is contiguous (the per-pixel
     arithmetic on them runs on whole planes). Same values as ``stack([x, y, 1]) / norm``.
+    ``rows``: only those rows of the grid (the same values as the full grid's rows).
     """
     cu, cv = camera.principal_point_px
     f = camera.focal_px
     off = (binning - 1) / 2
     u = (binning * np.arange(shape[1]) + off - cu) / f
     v = (binning * np.arange(shape[0]) + off - cv) / f
-    x, y = np.meshgrid(u, v)
+    x, y = np.meshgrid(u, v if rows is None else v[rows])
     planes = np.empty((3,) + x.shape)
     nrm = np.sqrt(x * x + y * y + 1.0)          # np.linalg.norm's sum order: same bits
     np.divide(x, nrm, out=planes[0])
@@ -260,18 +270,22 @@ def _seg_means(seg: np.ndarray, d: int, make) -> tuple[np.ndarray, tuple[np.ndar
     return share, tuple(means)
 
 
-def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray, *, strip_rows: int = 64) -> np.ndarray:
+def _normals_about_rays(theta: np.ndarray, phi: np.ndarray, rays: np.ndarray | Callable[[slice], np.ndarray], *,
+                        strip_rows: int = 64) -> np.ndarray:
     """``sfp.normals_from_angles(theta, phi, view_dirs=rays)``, NaN angles taken as 0.
 
     Component by component on contiguous planes, in strips of ``strip_rows`` rows (the temporaries
     stay in cache and never need fresh pages; only the (h, w, 3) output is full size), the sines
-    and cosines in float32 (:func:`_cos_sin32`): the same normals to ~1e-7.
+    and cosines in float32 (:func:`_cos_sin32`): the same normals to ~1e-7. ``rays``: (h, w, 3)
+    unit rays, or a function of a row slice giving those rows' rays (built strip by strip: no
+    full-grid ray array).
     """
     out = np.empty(np.shape(theta) + (3,))
 
     def strip(r0: int) -> None:
-        sl = slice(r0, r0 + strip_rows)
-        _normals_strip(np.nan_to_num(theta[sl]), np.nan_to_num(phi[sl]), rays[sl], out[sl])
+        sl = slice(r0, min(r0 + strip_rows, out.shape[0]))
+        _normals_strip(np.nan_to_num(theta[sl]), np.nan_to_num(phi[sl]), rays(sl) if callable(rays) else rays[sl],
+                       out[sl])
 
     _map_parallel(strip, list(range(0, out.shape[0], strip_rows)))      # disjoint rows
     return out
@@ -360,6 +374,66 @@ def _polarization(raw: np.ndarray, camera: Camera, method: str, cfg: Reconstruct
     dolp = st.dolp(s).astype(np.float64)
     aolp = st.aolp(s).astype(np.float64)
     return s[0].astype(np.float64), dolp, aolp, 2, sat
+
+
+@dataclass
+class _PolarBranch:
+    """What the cue-independent branch of stages 1 and 3 produces (:func:`_polarization_branch`)."""
+
+    s0: np.ndarray
+    dolp: np.ndarray
+    aolp: np.ndarray
+    binning: int
+    signal: np.ndarray
+    x: np.ndarray | None                # coordinates and rays of the working grid (paper method only)
+    y: np.ndarray | None
+    rays: np.ndarray | None
+    theta_raw: np.ndarray
+    continuity: Continuity
+    factor: int                         # the continuity test's downsampling of the working grid
+    edges: np.ndarray | None
+    pol_vec: tuple[np.ndarray, np.ndarray] | None
+    polarimetry_s: float
+    continuity_s: float
+
+
+def _polarization_branch(raw: np.ndarray, camera: Camera, method: str, cfg: Reconstruction, *,
+                         edges: bool, pol_vec: bool) -> _PolarBranch:
+    """Stage 1 and the parts of stage 3 that need no depth cue: Stokes, DoLP, AoLP, signal mask, rays
+    (paper method) and raw zenith; the DoLP continuity test (``dcd_downsample`` sensor pixels per
+    block); with ``edges`` the watershed's edge map (:func:`_edge_strength`; used only when the cue
+    finds several depth levels, but built here, beside the cue, where a free core hides it); with
+    ``pol_vec`` :func:`_dolp_vector` of (DoLP, AoLP). Runs beside :func:`_cue_branch`; times in s."""
+    t0 = time.perf_counter()
+    s0, dolp, aolp, b, sat = _polarization(raw, camera, method, cfg)
+    shape = dolp.shape
+    level = float(np.percentile(s0[::4, ::4], 99.9))
+    signal = (s0 > cfg.dark_fraction * level) & ~sat & np.isfinite(dolp)
+    # the paper method's depth normals need the full-grid coordinates and rays; the improved method's
+    # normals build their rays strip by strip
+    x, y, rays = _grid_rays(camera, shape, b) if method == "paper" else (None, None, None)
+    theta_raw = np.empty(shape)
+    _zenith_into(theta_raw, dolp, cfg.initial_ns)
+    t1 = time.perf_counter()
+    factor = max(1, int(round(cfg.dcd_downsample / b)))
+    cont = dolp_continuity(dolp, factor=factor, threshold=cfg.gdolp_threshold,
+                           dcd_threshold=cfg.dcd_threshold_px, valid=signal)
+    edge_map = _edge_strength(dolp, s0, signal) if edges else None
+    vec = _dolp_vector(dolp, aolp) if pol_vec else None
+    return _PolarBranch(s0, dolp, aolp, b, signal, x, y, rays, theta_raw, cont, factor, edge_map, vec,
+                        polarimetry_s=t1 - t0, continuity_s=time.perf_counter() - t1)
+
+
+def _cue_branch(raw: np.ndarray, camera: Camera, *, pooled: bool) -> tuple[DepthCue, DepthCue | None, float]:
+    """Stage 2: the raw depth cue and, with ``pooled``, the pooled-spectra cue; and its time (s).
+    Reads only the raw frame and the camera (runs beside :func:`_polarization_branch`)."""
+    t0 = time.perf_counter()
+    s0_sum = s0_sliding_sum(raw, dark=dark_level(raw, camera))
+    eight_bit = raw.dtype == np.uint8 and camera.sensor.bit_depth > 8
+    cue = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit)
+    # improved: a second cue from pooled spectra (fewer voids, less noise) sets each segment's level
+    cue_level = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit, pool=True) if pooled else None
+    return cue, cue_level, time.perf_counter() - t0
 
 
 def _cell_coords(cue: DepthCue, shape: tuple[int, int], binning: int) -> tuple[np.ndarray, np.ndarray]:
@@ -620,7 +694,7 @@ def _edge_strength(dolp: np.ndarray, s0: np.ndarray, signal: np.ndarray) -> np.n
 
     def scaled(img: np.ndarray) -> np.ndarray:
         g = ndimage.gaussian_gradient_magnitude(img, 2.0)
-        scale = float(np.median(g[signal])) if signal.any() else 1.0
+        scale = float(median_inplace(g[signal])) if signal.any() else 1.0
         g /= np.float32(scale if scale > 0 else 1.0)
         return g
 
@@ -689,39 +763,32 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     t_start = time.perf_counter()
     clock = [t_start]
 
-    def lap(name: str) -> None:
+    def lap(name: str, seconds: float | None = None) -> None:
+        """Close stage ``name``: the time since the previous lap, or ``seconds`` (a stage that ran
+        beside another; the next lap then counts from now)."""
         now = time.perf_counter()
-        timings[name] = now - clock[0]
+        timings[name] = now - clock[0] if seconds is None else seconds
         clock[0] = now
         if bar is not None:
             bar.set_postfix_str(name)
             bar.update(1)
 
     improved = method == "improved"
-    # 1 ---------------------------------------------------------------- polarimetry
-    s0, dolp, aolp, b, sat = _polarization(raw, camera, method, cfg)
+    # 1-3: the depth cue reads only the raw frame, the polarimetry and the DoLP's continuity tests only
+    # the Stokes components: the two branches run side by side (their stage times overlap)
+    pol, (cue, cue_level, t_cue) = _map_parallel(
+        lambda branch: branch(), [
+            lambda: _polarization_branch(raw, camera, method, cfg, edges=improved and mask is None,
+                                         pol_vec=improved),
+            lambda: _cue_branch(raw, camera, pooled=improved and cfg.cue_level_pooled)])
+    s0, dolp, aolp, b, signal, factor = pol.s0, pol.dolp, pol.aolp, pol.binning, pol.signal, pol.factor
+    x, y, rays, theta_raw, cont = pol.x, pol.y, pol.rays, pol.theta_raw, pol.continuity
     shape = dolp.shape
-    level = float(np.percentile(s0[::4, ::4], 99.9))
-    signal = (s0 > cfg.dark_fraction * level) & ~sat & np.isfinite(dolp)
-    x, y, rays = _grid_rays(camera, shape, b)
-    theta_raw = np.empty(shape)
-    _zenith_into(theta_raw, dolp, cfg.initial_ns)
-    lap("polarimetry")
-
-    # 2 ---------------------------------------------------------------- diffraction depth cue
-    s0_sum = s0_sliding_sum(raw, dark=dark_level(raw, camera))
-    eight_bit = raw.dtype == np.uint8 and camera.sensor.bit_depth > 8
-    cue = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit)
-    # improved: a second cue from pooled spectra (fewer voids, less noise) sets each segment's level
-    cue_level = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit, pool=True) \
-        if improved and cfg.cue_level_pooled else None
     rv, ru = _cell_coords(cue, shape, b)
-    lap("depth_cue")
+    lap("polarimetry", pol.polarimetry_s)
+    lap("depth_cue", t_cue)
 
     # 3 ---------------------------------------------------------------- continuity, segmentation
-    factor = max(1, int(round(cfg.dcd_downsample / b)))
-    cont = dolp_continuity(dolp, factor=factor, threshold=cfg.gdolp_threshold,
-                           dcd_threshold=cfg.dcd_threshold_px, valid=signal)
     # the DoLP says continuous (the paper's test): only a strong depth step (3x the jump) may still cut
     jump = cfg.depth_jump_rel * (3.0 if cont.continuous else 1.0)
     markers = _depth_markers(cue, shape, b, cfg, jump) if (improved and mask is None) else None
@@ -729,7 +796,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         labels = segments_from_mask(_resize_mask(mask, shape, camera.frame_shape, b), min_px=1)
         labels = np.where(signal, labels, 0).astype(np.int32)
     elif markers is not None and markers.max() > 1:
-        edges = _edge_strength(dolp, s0, signal)
+        edges = pol.edges if pol.edges is not None else _edge_strength(dolp, s0, signal)
         if not cont.continuous:
             edges = edges + upsample_nearest(cont.discontinuity, factor, shape)
         if signal.size > 300_000:          # a full frame: the watershed on 2x2 blocks, labels repeated back
@@ -752,12 +819,14 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     regions = [_cell_fractions(labels == k, cue, b, 0.25) > 0.5 for k in range(1, n_seg + 1)]
     if improved and cfg.cue_rescue_floor > 0:
         cue = _rescue_sparse_segments(cue, regions, cfg)
-    lap("continuity")
+    lap("continuity", (time.perf_counter() - clock[0]) + pol.continuity_s)
 
     # 4 ---------------------------------------------------------------- completion per segment
     completed = np.full(shape, np.nan)
     seg_windows: dict[int, int] = {}
-    for k in range(1, n_seg + 1):
+
+    def complete(k: int) -> None:
+        """Segment k's completed depth (writes only its pixels of ``completed``) and window count."""
         seg = labels == k
         region_cells = regions[k - 1]
         vals = cue.depth_m.copy()
@@ -775,29 +844,73 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             # as a constant depth; flagged by raw_depth_windows = 0 in the result
             cand = region_cells & np.isfinite(cue.raw_depth_m) & (cue.texture_snr >= cfg.min_texture_snr)
             if not cand.any():
-                continue
+                return
             top = cue.confidence >= 0.85 * np.max(cue.confidence[cand])
             z0 = float(np.median(cue.raw_depth_m[cand & top]))
             completed[seg] = z0
-            continue
+            return
         filled = complete_depth(vals, region_cells, sigma=cfg.completion_sigma_px)
         # extend beyond the segment's cells (nearest) so that interpolation at its border stays its own
         ok = np.isfinite(filled)
         _, (iy, ix) = ndimage.distance_transform_edt(~ok, return_indices=True)
         _fill_box(completed, seg, filled[iy, ix], rv, ru)
+
+    _map_parallel(complete, list(range(1, n_seg + 1)))      # segments are independent
     lap("completion")
 
     # 5 ---------------------------------------------------------------- normals of the depth, azimuth
+    # (improved: each segment's joint solve and then, on the same thread, its relief fit of stage 6 --
+    # a segment's fit waits only for its own azimuths -- beside the depth-referenced choice, which
+    # only the segments without a joint solve need)
     joint: dict[int, float] = {}
+    relief: dict[int, tuple] = {}
     if improved:
-        pol_vec = _dolp_vector(dolp, aolp)
-        phi, families, theta_diff, phi_diff, relax = _disambiguate_improved(aolp, dolp, labels, completed, camera,
-                                                                            b, cfg, cue.stride_px, pol_vec=pol_vec)
-        joint = (_disambiguate_joint(aolp, dolp, labels, phi, families, cue, camera, b, cfg, pol_vec=pol_vec)
-                 if cfg.joint_azimuth else {})
-        for k in list(families):
-            if k not in joint:           # the joint solve's segments need no relaxation
-                relax(k)
+        pol_vec = pol.pol_vec
+        phi = np.full(shape, np.nan)
+        members = [k for k in range(1, n_seg + 1) if np.any((labels == k) & np.isfinite(completed))]
+        joint_families: dict[int, tuple[str, float]] = {}
+        solve_joint = (_joint_solver(aolp, dolp, labels, phi, joint_families, set(members), cue, camera, b, cfg,
+                                     pol_vec=pol_vec) if cfg.joint_azimuth else None)
+        ref: list = []
+
+        def reference() -> tuple[None, None, float]:
+            """The depth-referenced family and relaxation (:func:`_disambiguate_improved`); its end."""
+            ref.extend(_disambiguate_improved(aolp, dolp, labels, completed, camera, b, cfg, cue.stride_px,
+                                              pol_vec=pol_vec, phi=phi, members=members))
+            return None, None, time.perf_counter()
+
+        def joint_and_index(k: int) -> tuple[float | None, tuple | None, float]:
+            """Segment k's joint solve (writes its pixels of phi) and, if solved, its relief fit; the
+            solve's end."""
+            misfit = solve_joint(k)
+            t_end = time.perf_counter()
+            fit = (_relief_index(k, labels, dolp, phi, cue, camera, b, cfg, s0=s0, hypotheses=HYPOTHESES[:1])
+                   if misfit is not None else None)
+            return misfit, fit, t_end
+
+        # segments are independent (each writes only its own pixels of phi and its own families entry);
+        # the largest segment (label 1) first: its solve and fit are the longest
+        chains = [(lambda k=k: joint_and_index(k)) for k in members] if solve_joint is not None else []
+        done = _map_parallel(lambda job: job(), chains[:1] + [reference] + chains[1:])
+        done = done[1:2] + done[:1] + done[2:]                       # reference first, then the members
+        _, families, theta_diff, phi_diff, relax = ref
+        families.update(joint_families)
+        for k, (misfit, fit, _) in zip(members, done[1:]):
+            if misfit is not None:
+                joint[k], relief[k] = misfit, fit
+        t_solved = max(r[2] for r in done) - clock[0]
+
+        def relax_and_index(k: int) -> tuple[tuple, float]:
+            """Segment k's relaxed choice (no joint solve) and relief fit; the relaxation's time."""
+            t0 = time.perf_counter()
+            relax(k)
+            t_relax = time.perf_counter() - t0
+            return _relief_index(k, labels, dolp, phi, cue, camera, b, cfg, s0=s0, hypotheses=HYPOTHESES), t_relax
+
+        rest = [k for k in members if k not in joint]
+        for k, (fit, _) in zip(rest, rest_out := _map_parallel(relax_and_index, rest)):
+            relief[k] = fit
+        t_azimuth = t_solved + max((r[1] for r in rest_out), default=0.0)
     else:
         n_diff = depth_normals(completed, x, y)
         theta_diff, phi_diff = reference_angles(n_diff, rays)
@@ -809,8 +922,14 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
                 continue
             phi[seg] = resolve_azimuth(aolp, phi_diff, family="diffuse")[seg]
             families[k] = ("diffuse", float("nan"))
+        t_azimuth = None
     phi_raw = np.where(labels > 0, aolp + np.pi / 2, np.nan)        # the blind choice of Fig. S12c
-    lap("disambiguation")
+    if t_azimuth is None:
+        lap("disambiguation")
+    else:                                # stage 6 counts from the end of the slowest azimuth solve
+        start5 = clock[0]
+        lap("disambiguation", t_azimuth)
+        clock[0] = start5 + t_azimuth
 
     # 6 ---------------------------------------------------------------- surface index per segment
     ns = {}
@@ -827,11 +946,6 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             s22_cache.append(edge & cue_valid_px & np.isfinite(theta_diff) & np.isfinite(dolp))
         return s22_cache[0]
 
-    # the relief fits of the segments are independent (each reads only its own pixels): in parallel
-    fitted = [k for k in range(1, n_seg + 1) if k in families] if improved else []
-    relief = dict(zip(fitted, _map_parallel(
-        lambda k: _relief_index(k, labels, dolp, phi, cue, camera, b, cfg, s0=s0,
-                                hypotheses=HYPOTHESES[:1] if k in joint else HYPOTHESES), fitted)))
     # improved, optionally: the zeniths from the noise-debiased DoLP (the relief fit reads it so)
     dolp_z = (_debiased_dolp(dolp, aolp, labels, list(families), cfg, b)
               if improved and cfg.zenith_debiased_dolp else dolp)
@@ -865,8 +979,13 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         if not np.isfinite(nk):
             nk = cfg.initial_ns
         ns[k] = cfg.initial_ns if k in unresolved else nk
-        _zenith_into(theta, dolp_z, cfg.initial_ns if k in unresolved else nk, seg)
-    normals = _normals_about_rays(theta, phi, rays)
+        n_use = cfg.initial_ns if k in unresolved else nk
+        if dolp_z is dolp and n_use == cfg.initial_ns:
+            np.copyto(theta, theta_raw, where=seg)      # stage 1's zeniths are those of the initial index
+        else:
+            _zenith_into(theta, dolp_z, n_use, seg)
+    normals = _normals_about_rays(theta, phi, rays if rays is not None else
+                                  (lambda rows: _grid_rays(camera, shape, b, rows=rows)[2]))
     have = np.isfinite(theta) & np.isfinite(phi)
     if not have.all():
         normals[~have] = np.nan
@@ -876,7 +995,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     depth = np.full(shape, np.nan)
     solvable = have & np.isfinite(completed)
     if improved and solvable.any():
-        lam = np.full(shape, cfg.prior_weight)
+        lam = np.broadcast_to(float(cfg.prior_weight), shape)      # (read at the solve grid's cells only)
         depth = _integrate_improved(normals, completed, labels, solvable, camera, b, cfg, lam)
         if cue_level is not None:
             depth = _relevel(depth, labels, cue_level, b, cfg)
@@ -919,7 +1038,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
 
 def _disambiguate_improved(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, completed: np.ndarray,
                            camera: Camera, b: int, cfg: Reconstruction, stride_px: int,
-                           pol_vec: tuple[np.ndarray, np.ndarray] | None = None):
+                           pol_vec: tuple[np.ndarray, np.ndarray] | None = None, phi: np.ndarray | None = None,
+                           members: list[int] | None = None):
     """Azimuth per pixel (family per segment, smoothed depth reference, DoLP-weighted relaxation).
 
     The smooth fields (depth normals, reference vector, relaxation averages) live on a grid
@@ -931,7 +1051,8 @@ def _disambiguate_improved(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarra
     phi (h, w), all NaN until ``relax(k)`` fills segment k; families {label: (family, score)};
     theta_diff and phi_diff (h, w, nearest-upsampled); ``relax``, the relaxation of one segment
     (deferred: a segment the joint solve takes over needs none). ``pol_vec``: :func:`_dolp_vector`
-    of (dolp, aolp) if already computed.
+    of (dolp, aolp) if already computed; ``phi``: the (h, w) array ``relax`` writes (else a new one);
+    ``members``: the segments with a completed depth, if already known (the others get no family).
     """
     from em3d_core.continuity import block_mean
     from em3d_core.sfp import azimuth_candidates
@@ -948,12 +1069,12 @@ def _disambiguate_improved(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarra
     sigma_ref = max(1.5, stride_px / (b * c))
     sigma_relax = max(1.0, stride_px / (4 * b * c))
     noise = 0.005
-    phi = np.full((h, w), np.nan)
+    phi = np.full((h, w), np.nan) if phi is None else phi
     families: dict[int, tuple[str, float]] = {}
     seg_cs: dict[int, np.ndarray] = {}
     for k in range(1, int(labels.max()) + 1):
         seg = labels == k
-        if not np.any(seg & np.isfinite(completed)):
+        if not (k in members if members is not None else np.any(seg & np.isfinite(completed))):
             continue
         seg_c = block_share(seg, c) > 0.5
         wfam = np.where(seg_c & (dolp_c > cfg.min_dolp), np.sin(np.nan_to_num(td_c)) ** 2, 0.0)
@@ -988,7 +1109,7 @@ def _disambiguate_improved(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarra
                             + uy * upsample_nearest(fy.astype(np.float32), c, (bh, bw)) >= 0,
                             np.float32(1), np.float32(-1))
         choice = np.where(sign > 0, cand[0], cand[1])
-        phi[box] = np.where(sb, choice, phi[box])
+        np.copyto(phi[box], choice, where=sb)      # only its own pixels: other segments run beside it
     theta_diff = upsample_nearest(td_c, c, (h, w))
     phi_diff = upsample_nearest(pd_c, c, (h, w))
     return phi, families, theta_diff, phi_diff, relax
@@ -1009,29 +1130,31 @@ def _prior_windows(seg: np.ndarray, cue: DepthCue, b: int, cfg: Reconstruction
     return gi, gj, vals[gi, gj]
 
 
-def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: np.ndarray,
-                        families: dict[int, tuple[str, float]], cue: DepthCue, camera: Camera, b: int,
-                        cfg: Reconstruction, pol_vec: tuple[np.ndarray, np.ndarray] | None = None
-                        ) -> dict[int, float]:
+def _joint_solver(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: np.ndarray,
+                  families: dict[int, tuple[str, float]], members: set[int], cue: DepthCue, camera: Camera,
+                  b: int, cfg: Reconstruction, pol_vec: tuple[np.ndarray, np.ndarray] | None = None):
     """Azimuth sign per segment from the joint polarization / cue-depth solve (improved method).
 
     For each segment with at least ``min_joint_windows`` cue windows on it, the log depth and the
     relaxed azimuth sign are solved together on a coarse grid (:func:`em3d_core.polarization_depth.
     solve_signed_depth`, zenith at the initial index); the signed AoLP direction ``s a`` of the
     solve grid, upsampled bilinearly, then picks each working-grid pixel's azimuth between its two
-    candidates (of the segment's family). ``phi`` is updated in place.
+    candidates (of the segment's family).
 
     Returns
     -------
-    {label: prior misfit} for the segments so solved (the others keep the step-5 choice).
-    ``pol_vec``: :func:`_dolp_vector` of (dolp, aolp) if already computed.
+    ``solve(k)``: the joint solve of segment k (one of ``members``, the segments with a completed
+    depth), which updates ``phi`` on the segment's pixels and sets ``families[k]`` (family, score) and
+    returns the prior misfit, or None where the segment is not so solved (it keeps the step-5
+    choice). Segments are independent: ``solve`` may run on several threads at once (each writes
+    only its own pixels and entry). ``pol_vec``: :func:`_dolp_vector` of (dolp, aolp) if already
+    computed.
     """
     from em3d_core.continuity import block_mean
     from em3d_core.polarization_depth import (dolp_noise_floor, dolp_reliability, reference_field,
                                               solve_signed_depth)
 
     h, w = labels.shape
-    out: dict[int, float] = {}
     pol_cache: dict[int, tuple] = {}
     dcos, dsin = pol_vec if pol_vec is not None else _dolp_vector(dolp, aolp)
 
@@ -1042,14 +1165,14 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
                             _solve_grid(labels.shape, b, d, camera))
         return pol_cache[d]
 
-    def one(k: int) -> None:
-        """The joint solve of segment k (writes phi on its pixels, families[k], out[k])."""
-        if k not in families:
-            return
+    def one(k: int) -> float | None:
+        """The joint solve of segment k (writes phi on its pixels and families[k]): its prior misfit."""
+        if k not in members:
+            return None
         seg = (labels == k) & np.isfinite(dolp) & np.isfinite(aolp)
         gi, gj, zc = _prior_windows(seg, cue, b, cfg)
         if zc.size < cfg.min_joint_windows:
-            return
+            return None
         def grid(d: int):
             seg_s = _seg_block_mean(seg, d, 0.0) > 0.99
             # polarization of every pixel (the occluding-contour condition looks across the segment's edge)
@@ -1073,7 +1196,7 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
         d_f = max(d, int(np.ceil(np.sqrt(seg.sum() / cfg.joint_family_unknowns))))
         seg_s, dolp_s, aolp_s, noise, opts = grid(d_f)
         if seg_s.sum() < 16:
-            return
+            return None
         cost = {}
         # (the two families are independent solves: in parallel too)
         fams = ("diffuse", "specular")
@@ -1124,11 +1247,9 @@ def _disambiguate_joint(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, 
             c0 += s0
             np.copyto(cand0, cand1, where=c0 < 0)
             np.copyto(phi[sb], cand0, where=seg[sb])
-        out[k] = res.misfit
+        return res.misfit
 
-    # segments are independent (each writes only its own pixels): one thread per core
-    _map_parallel(one, [k for k in range(1, int(labels.max()) + 1) if k in families])
-    return out
+    return one
 
 
 def _map_parallel(fn, items: list, *, call: bool = False) -> list:
@@ -1206,13 +1327,17 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     # normalized Stokes (q, u) averaged before the magnitude, then debiased for noise (the magnitude of
     # noisy components is biased up: a frontal apex would look 20-30 deg steep)
     def stokes_and_direction(bx):
-        c2, s2 = _cos_sin32(2 * phi[bx])
+        # float32(2 phi) is 2 float32(phi) exactly: the doubling in float32, on the one conversion
+        p32 = np.asarray(phi[bx], dtype=np.float32)
+        c2, s2 = _cos_sin32(p32 * np.float32(2))
         d32 = np.asarray(dolp[bx], dtype=np.float32)
-        return (d32 * c2, d32 * s2) + _cos_sin32(phi[bx])
+        return (d32 * c2, d32 * s2) + _cos_sin32(p32)
 
-    seg_s, (qs, us, cx, cy) = _seg_means(seg, d, stokes_and_direction)
+    # the block means and the noise level are independent: side by side (the largest segment's fit
+    # ends the stage, when the other segments' threads have finished)
+    (seg_s, (qs, us, cx, cy)), noise = _map_parallel(lambda job: job(), [
+        lambda: _seg_means(seg, d, stokes_and_direction), lambda: _stokes_noise(seg, dolp, phi, cfg, b, block=d)])
     seg_s = seg_s > 0.99
-    noise = _stokes_noise(seg, dolp, phi, cfg, b, block=d)
     dolp_s = debias_dolp(np.hypot(qs, us), noise, mask=seg_s, size=3)
     phi_s = np.arctan2(cy, cx)
     seg_s &= np.isfinite(dolp_s) & np.isfinite(phi_s)
@@ -1383,13 +1508,20 @@ def _integrate_improved(normals, completed, labels, solvable, camera: Camera, b:
             with np.errstate(invalid="ignore", divide="ignore"):
                 return np.where(cnt > 0, _block_sum(np.where(sol, a, 0.0), d) / np.maximum(cnt, 1), np.nan)
 
-        n_s = np.stack([mean_on_solvable(normals[crop][..., i]) for i in range(3)], axis=-1)
+        def log_prior() -> np.ndarray:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                return mean_on_solvable(np.log(np.where(sol, completed[crop], 1.0)))
+
+        def purity() -> np.ndarray:
+            """Block labels must be pure: 99 % of the block carries the label of its centre pixel."""
+            same = labels[crop].reshape(hs, d, ws, d) == lab_s[:, None, :, None]
+            return _block_sum(same.reshape(hs * d, ws * d).view(np.uint8), d) / (d * d) >= 0.99
+
+        # the five full-grid reductions are independent: side by side
+        *comps, prior_s, pure = _map_parallel(lambda job: job(), [
+            *[(lambda i=i: mean_on_solvable(normals[crop][..., i])) for i in range(3)], log_prior, purity])
+        n_s = np.stack(comps, axis=-1)
         n_s /= np.linalg.norm(n_s, axis=-1, keepdims=True)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            prior_s = mean_on_solvable(np.log(np.where(sol, completed[crop], 1.0)))
-        # block labels must be pure: 99 % of the block carries the label of its centre pixel
-        same = labels[crop].reshape(hs, d, ws, d) == lab_s[:, None, :, None]
-        pure = _block_sum(same.reshape(hs * d, ws * d).view(np.uint8), d) / (d * d) >= 0.99
         ok_s &= pure & (lab_s > 0)
     else:
         lab_s, ok_s, n_s = labels, solvable & (labels > 0), normals

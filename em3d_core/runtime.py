@@ -8,12 +8,21 @@ are freed (or trims its heap top), so every temporary starts on fresh pages: one
 costs ~10 us, i.e. ~25 ms for each fresh 10 MB array -- about 0.2 s of a frame's reconstruction
 went to page faults. Keeping freed memory in the process's heap lets later temporaries reuse pages
 that are already mapped.
+
+Two more sources of fresh pages, measured with ``perf record -e page-faults`` on the speed frame
+(~12k faults per warm reconstruction): the worker threads' own malloc arenas (each thread of the
+fan-out gets a secondary arena, whose 64 MiB heaps glibc unmaps or ``MADV_DONTNEED``-shrinks when
+they empty, so a thread's temporaries start on fresh pages again) and blocks above the mmap
+threshold (32 MiB at most: SuperLU's factor storage, a few full-grid stacks), which always come
+from and go back to ``mmap``. One arena for all threads and no mmap'd chunks leave ~4k faults,
+nearly all inside SuperLU's first writes to its (over-allocated, partly touched) factor storage.
 """
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Iterable
 
@@ -36,34 +45,80 @@ def max_threads() -> int:
     return max(1, os.cpu_count() or 1)
 
 
+#: work items of map_parallel running now (a thread waiting for its own nested fan-out does not count)
+_running = 0
+_running_lock = threading.Lock()
+_local = threading.local()
+
+
+def _add_running(k: int) -> None:
+    global _running
+    with _running_lock:
+        _running += k
+
+
 def map_parallel(fn: Callable[[Any], Any], items: Iterable[Any], *, threads: int | None = None) -> list:
     """``[fn(x) for x in items]``, on up to ``threads`` threads (default :func:`max_threads`).
 
     For independent pieces of work that spend their time in numpy, scipy and the FFTs, which release
     the GIL (window batches, row strips, per-segment solves, separate filters). Each piece must write
     only its own part of any shared output, so that the results are those of the serial loop.
+
+    Nested fan-outs share the cores: a call made inside another's work item gets at most the
+    threads that :func:`max_threads` leaves beside the items running at the moment of the call (its
+    own included, as it waits), so that two branches of work side by side do not each start a
+    thread per core (more runnable threads than cores only add switching, GIL hand-offs and cache
+    misses; on the speed frame ~0.05-0.1 s of CPU). The share is fixed when the call starts (an
+    item that ends later does not lend its core to a running nested call). The number of threads
+    never changes the results.
     """
     items = list(items)
     n = min(max_threads() if threads is None else max(1, int(threads)), len(items))
+    nested = getattr(_local, "worker", False)
+    if n > 1 and nested:
+        with _running_lock:
+            n = min(n, max(1, max_threads() - _running + 1))
     if n <= 1:
         return [fn(x) for x in items]
-    with ThreadPoolExecutor(n) as pool:
-        return list(pool.map(fn, items))
+
+    def run(x: Any) -> Any:
+        _local.worker = True
+        _add_running(1)
+        try:
+            return fn(x)
+        finally:
+            _add_running(-1)
+
+    if nested:
+        _add_running(-1)            # this item waits for its nested ones
+    try:
+        with ThreadPoolExecutor(n) as pool:
+            return list(pool.map(run, items))
+    finally:
+        if nested:
+            _add_running(1)
 
 
-_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -2, -3, -4, -8
 
 
 def retain_freed_memory(*, mmap_threshold_bytes: int = 32 << 20, trim_threshold_bytes: int = 1 << 30,
-                        top_pad_bytes: int = 64 << 20) -> bool:
+                        top_pad_bytes: int = 64 << 20, mmap_chunks: bool = False, one_arena: bool = True) -> bool:
     """Ask glibc's allocator to keep freed memory for reuse (``mallopt``); process-wide.
+
+    Call it early, before the fan-out's first threads (a thread that already has its own arena
+    keeps it).
 
     Parameters
     ----------
     mmap_threshold_bytes : blocks below this come from the heap, not from ``mmap`` (glibc's
-        maximum is 32 MiB on 64-bit systems).
+        maximum is 32 MiB on 64-bit systems); only matters with ``mmap_chunks``.
     trim_threshold_bytes : free memory at the heap top kept before it is returned to the system.
     top_pad_bytes : extra memory requested each time the heap grows.
+    mmap_chunks : allow blocks above the threshold to be mmap'd (glibc's default); False: every
+        block comes from the heap (``M_MMAP_MAX`` 0), so that large blocks reuse mapped pages too.
+    one_arena : all threads allocate from the main arena (``M_ARENA_MAX`` 1), whose heap keeps its
+        memory; the fan-out's threads allocate few, large blocks, so the shared lock costs nothing.
 
     Returns
     -------
@@ -80,4 +135,8 @@ def retain_freed_memory(*, mmap_threshold_bytes: int = 32 << 20, trim_threshold_
     ok = mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold_bytes)) == 1
     ok &= mallopt(_M_TRIM_THRESHOLD, int(trim_threshold_bytes)) == 1
     ok &= mallopt(_M_TOP_PAD, int(top_pad_bytes)) == 1
+    if not mmap_chunks:
+        ok &= mallopt(_M_MMAP_MAX, 0) == 1
+    if one_arena:
+        ok &= mallopt(_M_ARENA_MAX, 1) == 1
     return bool(ok)

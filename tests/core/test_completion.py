@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from em3d_core.completion import complete_depth, fill_voids, reject_far_from_median, reject_outliers, rescue_agreeing
 
@@ -83,3 +84,23 @@ def test_rescue_keeps_faint_windows_that_agree_and_only_those():
     # without a floor below the threshold nothing is rescued
     same = rescue_agreeing(z, conf, usable, threshold=0.35, floor=0.35)
     assert np.isfinite(same).sum() == 1
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("n", [1, 2, 7, 8, 10001, 10000])
+def test_median_inplace_is_np_median(rng, dtype, n):
+    """The one-partition median gives np.median's value and type bit for bit (odd and even sizes,
+    ties, NaN), reordering only its argument."""
+    from em3d_core.completion import median_inplace
+
+    x = rng.gamma(2.0, size=n).astype(dtype)
+    x[: n // 3] = x[0]                                    # ties
+    got = median_inplace(x.copy())
+    want = np.median(x)
+    assert got == want and type(got) is type(want)
+    y = x.copy()
+    y[n // 2] = np.nan
+    assert np.isnan(median_inplace(y.copy())) and np.isnan(np.median(y))
+    z = x.copy()
+    median_inplace(z)
+    np.testing.assert_array_equal(np.sort(z), np.sort(x))
