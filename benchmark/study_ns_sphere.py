@@ -276,8 +276,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--texture", type=float, default=SphereSetup.texture_m, help="noise feature size (m)")
     ap.add_argument("--contrast", type=float, default=SphereSetup.contrast, help="texture contrast")
     ap.add_argument("--diagnose", action="store_true")
-    ap.add_argument("--cache", type=Path, default=Path("/tmp/em3d_ns_study"))
+    ap.add_argument("--cache", type=Path, default=None,
+                    help="simulation cache (default $EM3D_CACHE_DIR/ns_study or ~/.cache/em3d/ns_study)")
     a = ap.parse_args(argv)
+    if a.cache is None:
+        from benchmark.cache import default_cache_dir
+        a.cache = default_cache_dir().parent / "ns_study"
     setup = SphereSetup(a.radius, a.front, a.size, a.spp, a.layers, a.wall, a.seed, a.texture, a.contrast)
     print(f"sphere r={setup.radius_m * 1e3:.1f} mm, front {setup.front_m} m, window {setup.roi}, "
           f"{setup.spp} spp, {setup.layers} layers, wall {setup.wall_m} m, texture {setup.texture_m * 1e3} mm x {setup.contrast}")
