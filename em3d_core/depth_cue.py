@@ -16,15 +16,18 @@ Coordinates: pixel (row v, col u) of the frame (the camera window), centres in p
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from em3d_core.camera import Calibration, Camera, Reconstruction, depth_from_angle
 from em3d_core.cepstrum import cepstrum_rotation_batch, pool_neighbours, power_spectra
+from em3d_core.runtime import SharedWork, map_parallel
 
 __all__ = ["DepthCue", "s0_sliding_sum", "window_starts", "texture_snr", "texture_snr_grid", "diffraction_depth"]
 
 _CHUNK = 512  # windows per batch of FFTs (bounds memory: 512 x 96 x 96 float32 ~ 19 MB per buffer)
+_SHARED_BATCHES = 16  # at least this many batches when they are shared with another branch
 
 
 @dataclass(frozen=True)
@@ -190,7 +193,8 @@ def _ring(cal: Calibration, settings: Reconstruction) -> tuple[float, float]:
 
 def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float = 0.5,
                       counts_8bit: bool = False, settings: Reconstruction | None = None,
-                      workers: int | None = None, pool: bool = False) -> DepthCue:
+                      workers: int | None = None, pool: bool = False,
+                      share: Callable[[SharedWork], None] | None = None) -> DepthCue:
     """Raw depth map from the cepstrum of overlapping windows of ``intensity``.
 
     Parameters
@@ -213,6 +217,10 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
         Average each window's power spectrum with its 3 x 3 neighbours' (binomial weights,
         :func:`em3d_core.cepstrum.pool_neighbours`) before the cepstrum: the improved method's cue. The
         paper takes every sub-image alone (``False``).
+    share : callable, optional
+        Handed the window batches as a :class:`em3d_core.runtime.SharedWork` before they run (on this
+        thread alone), so that a branch of work beside the cue can take batches when it is done; the
+        result does not change. Default: the batches on :func:`em3d_core.runtime.map_parallel`.
 
     Returns
     -------
@@ -243,6 +251,8 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
         # batches of whole window rows (pooling needs the rows above and below: one halo row each side,
         # so that every batch pools exactly as the whole grid would)
         rows = max(1, _CHUNK // gu)
+        if share is not None:            # finer batches, so that a helper finds some left to take
+            rows = max(1, min(rows, -(-gv // _SHARED_BATCHES)))
 
         def chunk(r0: int) -> None:
             r1 = min(gv, r0 + rows)
@@ -259,8 +269,13 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
 
         # chunks on parallel threads, one FFT thread each: numpy and the FFTs release the GIL, so the
         # whole per-window pipeline runs on every core (not only the transforms)
-        from em3d_core.runtime import map_parallel
-        map_parallel(chunk, range(0, gv, rows), threads=None if workers is None or workers < 0 else workers)
+        if share is not None:
+            work = SharedWork(chunk, range(0, gv, rows))
+            share(work)
+            work.run()
+            work.wait()
+        else:
+            map_parallel(chunk, range(0, gv, rows), threads=None if workers is None or workers < 0 else workers)
     raw_depth = depth_from_angle(ang, cal).reshape(gv, gu) if n else np.zeros((gv, gu))
     conf = conf.reshape(gv, gu)
     if n:

@@ -88,6 +88,7 @@ from em3d_core.integration import frankot_chellappa, log_depth_gradients, poisso
 from em3d_core.material_id import identify_material, load_materials
 from em3d_core.mosaic import split_mosaic
 from em3d_core.polarimetry import check_raw, dark_level, polarimetry
+from em3d_core.runtime import SharedWork
 from em3d_core.segmentation import (depth_clusters, segment, segments_from_mask, upsample_nearest,
                                     watershed_segments)
 from em3d_core.sfp import zenith_from_dolp_diffuse
@@ -424,15 +425,17 @@ def _polarization_branch(raw: np.ndarray, camera: Camera, method: str, cfg: Reco
                         polarimetry_s=t1 - t0, continuity_s=time.perf_counter() - t1)
 
 
-def _cue_branch(raw: np.ndarray, camera: Camera, *, pooled: bool) -> tuple[DepthCue, DepthCue | None, float]:
+def _cue_branch(raw: np.ndarray, camera: Camera, *, pooled: bool, share=None
+                ) -> tuple[DepthCue, DepthCue | None, float]:
     """Stage 2: the raw depth cue and, with ``pooled``, the pooled-spectra cue; and its time (s).
-    Reads only the raw frame and the camera (runs beside :func:`_polarization_branch`)."""
+    Reads only the raw frame and the camera (runs beside :func:`_polarization_branch`, which takes
+    window batches handed to ``share`` once it is done: :func:`em3d_core.depth_cue.diffraction_depth`)."""
     t0 = time.perf_counter()
     s0_sum = s0_sliding_sum(raw, dark=dark_level(raw, camera))
     eight_bit = raw.dtype == np.uint8 and camera.sensor.bit_depth > 8
-    cue = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit)
+    cue = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit, share=share)
     # improved: a second cue from pooled spectra (fewer voids, less noise) sets each segment's level
-    cue_level = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit, pool=True) if pooled else None
+    cue_level = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit, pool=True, share=share) if pooled else None
     return cue, cue_level, time.perf_counter() - t0
 
 
@@ -776,11 +779,19 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     improved = method == "improved"
     # 1-3: the depth cue reads only the raw frame, the polarimetry and the DoLP's continuity tests only
     # the Stokes components: the two branches run side by side (their stage times overlap)
+    # (the cue is the longer branch: the polarimetry's thread then takes cue window batches)
+    cue_work: list[SharedWork] = []
+
+    def polarimetry_then_cue() -> _PolarBranch:
+        out = _polarization_branch(raw, camera, method, cfg, edges=improved and mask is None, pol_vec=improved)
+        for work in list(cue_work):
+            work.run()
+        return out
+
     pol, (cue, cue_level, t_cue) = _map_parallel(
         lambda branch: branch(), [
-            lambda: _polarization_branch(raw, camera, method, cfg, edges=improved and mask is None,
-                                         pol_vec=improved),
-            lambda: _cue_branch(raw, camera, pooled=improved and cfg.cue_level_pooled)])
+            polarimetry_then_cue,
+            lambda: _cue_branch(raw, camera, pooled=improved and cfg.cue_level_pooled, share=cue_work.append)])
     s0, dolp, aolp, b, signal, factor = pol.s0, pol.dolp, pol.aolp, pol.binning, pol.signal, pol.factor
     x, y, rays, theta_raw, cont = pol.x, pol.y, pol.rays, pol.theta_raw, pol.continuity
     shape = dolp.shape

@@ -26,7 +26,7 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, Callable, Iterable
 
-__all__ = ["retain_freed_memory", "max_threads", "map_parallel"]
+__all__ = ["retain_freed_memory", "max_threads", "map_parallel", "SharedWork"]
 
 
 def max_threads() -> int:
@@ -97,6 +97,55 @@ def map_parallel(fn: Callable[[Any], Any], items: Iterable[Any], *, threads: int
     finally:
         if nested:
             _add_running(1)
+
+
+class SharedWork:
+    """Independent work items that any thread may take in turn, each run exactly once.
+
+    The owner calls :meth:`run` and then :meth:`wait`; another branch of work that finishes early
+    may call :meth:`run` too and take the items still left, so that its core does not sit idle while
+    the owner works alone (the depth cue beside the polarimetry: :mod:`em3d_core.reconstruct`). As
+    with :func:`map_parallel`, each item must write only its own part of any shared output; the
+    results do not depend on which thread ran which item.
+    """
+
+    def __init__(self, fn: Callable[[Any], Any], items: Iterable[Any]):
+        self._fn = fn
+        self._items = list(items)
+        self._next = 0
+        self._done = 0
+        self._error: BaseException | None = None
+        self._cond = threading.Condition()
+        self.results: list = [None] * len(self._items)
+
+    def run(self) -> None:
+        """Run items until none is left to take (returns at once when all are taken)."""
+        while True:
+            with self._cond:
+                i = self._next
+                if i >= len(self._items) or self._error is not None:
+                    return
+                self._next += 1
+            try:
+                self.results[i] = self._fn(self._items[i])
+            except BaseException as exc:       # re-raised by wait(), in the owner's thread
+                with self._cond:
+                    self._error = exc
+                    self._done = len(self._items)
+                    self._cond.notify_all()
+                return
+            with self._cond:
+                self._done += 1
+                self._cond.notify_all()
+
+    def wait(self) -> list:
+        """Block until every item has run (on any thread); the results in item order."""
+        with self._cond:
+            while self._done < len(self._items):
+                self._cond.wait()
+        if self._error is not None:
+            raise self._error
+        return self.results
 
 
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -2, -3, -4, -8

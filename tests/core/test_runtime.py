@@ -57,3 +57,79 @@ def test_a_nested_fan_out_alone_uses_the_free_cores(monkeypatch):
 
     map_parallel(lambda f: f(), [late, lambda: None])
     assert len(threads) == 2
+
+
+def test_shared_work_runs_each_item_once_whoever_takes_it():
+    import threading
+    import time
+
+    from em3d_core.runtime import SharedWork
+
+    seen = []
+    lock = threading.Lock()
+    owner = threading.get_ident()
+    helper_took_one = threading.Event()
+
+    def item(i):
+        if threading.get_ident() == owner:
+            helper_took_one.wait(5.0)        # let the helper in before the owner takes everything
+        else:
+            helper_took_one.set()
+        time.sleep(0.002)
+        with lock:
+            seen.append((i, threading.get_ident()))
+        return i * i
+
+    work = SharedWork(item, range(40))
+    helper = threading.Thread(target=work.run)
+    helper.start()
+    work.run()
+    out = work.wait()
+    helper.join()
+    assert out == [i * i for i in range(40)]
+    assert sorted(i for i, _ in seen) == list(range(40))              # each exactly once
+    assert len({t for _, t in seen}) == 2                              # both threads took items
+    work.run()                                                         # nothing left: returns at once
+    assert len(seen) == 40
+
+
+def test_shared_work_raises_the_items_error_in_the_owner():
+    import pytest
+
+    from em3d_core.runtime import SharedWork
+
+    def item(i):
+        if i == 3:
+            raise ValueError("bad item")
+        return i
+
+    work = SharedWork(item, range(6))
+    work.run()
+    with pytest.raises(ValueError, match="bad item"):
+        work.wait()
+
+
+def test_depth_cue_with_a_helping_thread_equals_the_plain_cue(rng):
+    """Window batches taken by another thread (diffraction_depth's ``share``) give the same cue."""
+    import threading
+
+    from em3d_core.depth_cue import diffraction_depth, s0_sliding_sum
+    from recon_synth import plane_scene, synthetic_camera
+
+    cam = synthetic_camera((384, 512))
+    sc = plane_scene(cam, z0_m=0.8, tilt_rad=0.3, rng=rng)
+    s0 = s0_sliding_sum(sc["raw"])
+    plain = diffraction_depth(s0, cam, workers=1)
+    helpers = []
+
+    def share(work):
+        t = threading.Thread(target=work.run)
+        t.start()
+        helpers.append(t)
+
+    shared = diffraction_depth(s0, cam, share=share)
+    for t in helpers:
+        t.join()
+    assert helpers
+    for name in ("depth_m", "raw_depth_m", "confidence", "texture_snr", "angle_rad"):
+        np.testing.assert_array_equal(getattr(shared, name), getattr(plain, name))
