@@ -92,8 +92,8 @@ def power_spectra(patches: np.ndarray, *, window: bool = True, workers: int | No
     if window:
         x *= _hann2(h, w, np.float32)
     spec = sfft.rfft2(x, workers=workers or -1, overwrite_x=True)
-    p = np.multiply(spec.real, spec.real)
-    p += spec.imag * spec.imag
+    p = np.square(spec.real)
+    p += np.square(spec.imag)
     return p
 
 
