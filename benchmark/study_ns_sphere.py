@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import inspect
 import json
 import time
@@ -113,12 +112,17 @@ def scene_dict(setup: SphereSetup, n_true: float) -> dict[str, Any]:
 
 def simulated(setup: SphereSetup, n_true: float, cache: Path, psf_stack=None) -> Path:
     """Folder of the simulated frame (``raw.png``, ``camera.toml``, ``truth.exr``, ``stokes.exr``),
-    simulated on first use and cached by a hash of the scene and the samples."""
+    simulated on first use and cached under the benchmark's content key
+    (:func:`benchmark.cache.simulation_key`: scene, samples, camera and simulator version)."""
+    from benchmark.cache import simulation_key
+    from em3d_core.camera import camera_to_toml
     from em3d_sim.scene import scene_from_dict
     from em3d_sim.simulate import simulate_scene
 
     data = scene_dict(setup, n_true)
-    key = hashlib.sha1(json.dumps([data, setup.spp], sort_keys=True).encode()).hexdigest()[:12]
+    data.setdefault("render", {})["spp"] = int(setup.spp)
+    scene = scene_from_dict(data, path=SCENE)
+    key = simulation_key(scene.to_dict(), camera_to_toml(scene.build_camera()))
     out = cache / f"{data['name']}-{key}"
     if not (out / "meta.json").is_file():
         if psf_stack is None:
@@ -126,8 +130,7 @@ def simulated(setup: SphereSetup, n_true: float, cache: Path, psf_stack=None) ->
             from em3d_sim.optics import build_psf_stack
             psf_stack = build_psf_stack(preset_camera("em3d-prototype"))
         t = time.perf_counter()
-        simulate_scene(scene_from_dict(data, path=SCENE), out, spp=setup.spp, psf_stack=psf_stack,
-                       progress=False, force=True)
+        simulate_scene(scene, out, psf_stack=psf_stack, progress=False, force=True)
         print(f"  simulated n={n_true} in {time.perf_counter() - t:.0f} s -> {out}")
     return out
 
