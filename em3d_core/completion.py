@@ -53,6 +53,16 @@ def masked_gaussian(values: np.ndarray, region: np.ndarray, sigma: float) -> np.
     return np.where(ok, out, np.nan)
 
 
+def _shifted(a: np.ndarray, fill: float, size: int = 3, *, centre: bool = True) -> list[np.ndarray]:
+    """Views of the (h, w) grid ``a`` at every offset of a ``size`` x ``size`` neighbourhood, row by
+    row (``fill`` beyond the border); without the zero offset unless ``centre``."""
+    r = size // 2
+    h, w = a.shape
+    pad = np.pad(a, r, mode="constant", constant_values=fill)
+    return [pad[dv:dv + h, du:du + w] for dv in range(size) for du in range(size)
+            if centre or not dv == du == r]
+
+
 def reject_outliers(values: np.ndarray, region: np.ndarray, *, rel: float = 0.03, size: int = 3) -> np.ndarray:
     """Drop cells that differ from the median of their valid neighbours by more than ``rel`` (relative).
 
@@ -60,10 +70,7 @@ def reject_outliers(values: np.ndarray, region: np.ndarray, *, rel: float = 0.03
     filtering would smear it, so the improved method removes it first.
     """
     z = np.where(region & np.isfinite(values), values, np.nan)
-    r = size // 2
-    pad = np.pad(z, r, mode="constant", constant_values=np.nan)
-    h, w = z.shape
-    stack = np.stack([pad[dv:dv + h, du:du + w] for dv in range(size) for du in range(size)])
+    stack = np.stack(_shifted(z, np.nan, size))
     med = _nanmedian0(stack)
     bad = np.isfinite(z) & np.isfinite(med) & (np.abs(z - med) > rel * np.abs(med))
     return np.where(bad, np.nan, z)
@@ -96,15 +103,10 @@ def reject_far_from_median(values: np.ndarray, *, rel_floor: float, k: float = 4
     far = fin & (np.abs(z - med) > k * max(mad, rel_floor * abs(med)))
     if not far.any():
         return z
-    h, w = z.shape
-    pad = np.pad(z, 1, mode="constant", constant_values=np.nan)
     support = np.zeros(z.shape, int)
     with np.errstate(invalid="ignore"):
-        for dv in (0, 1, 2):
-            for du in (0, 1, 2):
-                if dv == du == 1:
-                    continue
-                support += np.abs(pad[dv:dv + h, du:du + w] - z) <= rel_agree * np.abs(z)
+        for nb in _shifted(z, np.nan, centre=False):
+            support += np.abs(nb - z) <= rel_agree * np.abs(z)
     return np.where(far & (support < min_support), np.nan, z)
 
 
@@ -131,17 +133,10 @@ def rescue_agreeing(raw_depth: np.ndarray, confidence: np.ndarray, usable: np.nd
     """
     z = np.where(usable & (confidence >= floor) & np.isfinite(raw_depth), raw_depth, np.nan)
     c = np.where(np.isfinite(z), confidence, 0.0)
-    h, w = z.shape
-    zp = np.pad(z, 1, mode="constant", constant_values=np.nan)
-    cp = np.pad(c, 1, mode="constant", constant_values=0.0)
     agree = np.zeros(z.shape)
     with np.errstate(invalid="ignore"):
-        for dv in (0, 1, 2):
-            for du in (0, 1, 2):
-                if dv == du == 1:
-                    continue
-                near = np.abs(zp[dv:dv + h, du:du + w] - z) <= rel_agree * np.abs(z)
-                agree += np.where(near, cp[dv:dv + h, du:du + w], 0.0)
+        for zn, cn in zip(_shifted(z, np.nan, centre=False), _shifted(c, 0.0, centre=False)):
+            agree += np.where(np.abs(zn - z) <= rel_agree * np.abs(z), cn, 0.0)
     keep = np.isfinite(z) & ((c >= threshold) | ((agree > 0) & (c + agree >= threshold)))
     return np.where(keep, raw_depth, np.nan)
 
