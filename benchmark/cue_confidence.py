@@ -166,24 +166,27 @@ def bias_by_depth(err: np.ndarray, z_true: np.ndarray, *, edges=DEPTH_EDGES) -> 
     return rows
 
 
-def cue_window_errors(raw: np.ndarray, camera: Camera, truth: Truth, *, pooled: bool,
-                      settings: StudySettings) -> dict[str, np.ndarray]:
-    """The clean, textured windows of one frame: relative error of the raw cue, confidence, truth depth.
+def cue_window_errors(raw: np.ndarray, camera: Camera, truth: Truth, *, settings: StudySettings
+                      ) -> dict[str, dict[str, np.ndarray]]:
+    """The clean, textured windows of one frame, for the paper's cue (``"plain"``) and the pooled one:
+    relative error of the raw cue, confidence, truth depth.
 
-    Windows below the camera's ``min_texture_snr`` are left out (they are voids whatever their
-    confidence). Returns flat arrays ``error``, ``confidence``, ``z_true`` (m).
+    Both cues are the reconstruction's own (one S0 sum, :func:`em3d_core.reconstruct._cue_branch`)
+    and share their window grid, so the truth of each window is computed once. Windows below the
+    camera's ``min_texture_snr`` are left out (they are voids whatever their confidence). Returns, per
+    cue, flat arrays ``error``, ``confidence``, ``z_true`` (m).
     """
-    from em3d_core.depth_cue import diffraction_depth, s0_sliding_sum
-    from em3d_core.polarimetry import dark_level
+    from em3d_core.reconstruct import _cue_branch
 
-    s0 = s0_sliding_sum(raw, dark=dark_level(raw, camera))
-    eight_bit = raw.dtype == np.uint8 and camera.sensor.bit_depth > 8
-    cue = diffraction_depth(s0, camera, counts_8bit=eight_bit, pool=pooled)
-    z_window, clean = window_truth(truth, cue, max_depth_spread=settings.max_depth_spread)
-    sel = clean & (cue.texture_snr >= camera.reconstruction.min_texture_snr)
-    with np.errstate(invalid="ignore"):
-        err = cue.raw_depth_m / z_window - 1.0
-    return {"error": err[sel], "confidence": cue.confidence[sel], "z_true": z_window[sel]}
+    plain, pooled, _ = _cue_branch(raw, camera, pooled=True)
+    z_window, clean = window_truth(truth, plain, max_depth_spread=settings.max_depth_spread)
+    out = {}
+    for name, cue in (("plain", plain), ("pooled", pooled)):
+        sel = clean & (cue.texture_snr >= camera.reconstruction.min_texture_snr)
+        with np.errstate(invalid="ignore"):
+            err = cue.raw_depth_m / z_window - 1.0
+        out[name] = {"error": err[sel], "confidence": cue.confidence[sel], "z_true": z_window[sel]}
+    return out
 
 
 def summarize(windows: dict[str, np.ndarray], camera_threshold: float, settings: StudySettings) -> dict[str, Any]:
@@ -295,8 +298,7 @@ def run_study(suite_name: str, runs: list, out: Path, *, settings: StudySettings
         if threshold is None:
             threshold = float(camera.reconstruction.confidence_threshold)
         counts = {}
-        for name in windows:
-            w = cue_window_errors(raw, camera, truth, pooled=name == "pooled", settings=settings)
+        for name, w in cue_window_errors(raw, camera, truth, settings=settings).items():
             windows[name].append(w)
             counts[name] = int(w["error"].size)
         run_rows.append({"name": run.name, "sim_key": key, "windows": counts})
