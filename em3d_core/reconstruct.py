@@ -78,7 +78,8 @@ from scipy import ndimage
 
 from em3d_core import stokes as st
 from em3d_core.camera import Camera, Reconstruction
-from em3d_core.completion import complete_depth, median_inplace, reject_far_from_median, reject_outliers
+from em3d_core.completion import (complete_depth, median_inplace, reject_far_from_median, reject_outliers,
+                                  rescue_agreeing)
 from em3d_core.continuity import Continuity, block_share, dolp_continuity
 from em3d_core.depth_cue import DepthCue, diffraction_depth, s0_sliding_sum
 from em3d_core.disambiguation import (choose_family, depth_normals, reference_angles, reference_vector,
@@ -1417,8 +1418,6 @@ def _rescue_sparse_segments(cue: DepthCue, regions: list[np.ndarray], cfg: Recon
     and :func:`em3d_core.completion.rescue_agreeing` adds the windows of confidence
     ``>= cue_rescue_floor`` that agree with a neighbour. Elsewhere the threshold alone decides.
     """
-    from em3d_core.completion import rescue_agreeing
-
     usable = (cue.texture_snr >= cfg.min_texture_snr) & np.isfinite(cue.raw_depth_m)
     rescued = rescue_agreeing(cue.raw_depth_m, cue.confidence, usable, threshold=cfg.confidence_threshold,
                               floor=cfg.cue_rescue_floor, rel_agree=RESCUE_AGREE_REL)
