@@ -152,13 +152,16 @@ class SphereCase:
     log_depth : (K,) log of the true depth averaged over each window with the same weights (what an
         unbiased, noiseless cue reads; the relief at the true index matches it up to an offset and
         the integration's discretization).
-    n_true : the index of the DoLP; windows : K; cells : solve-grid cells integrated; d : the solve
-        grid's coarsening of the working grid; camera, setup : what produced it.
+    n_true : the index of the DoLP; windows : K; centres_v, centres_u : (K,) the windows' centres
+    (frame pixels, row and column); cells : solve-grid cells integrated; d : the solve grid's
+    coarsening of the working grid; camera, setup : what produced it.
     """
 
     relief: Callable[[float], np.ndarray]
     log_depth: np.ndarray
     n_true: float
+    centres_v: np.ndarray
+    centres_u: np.ndarray
     windows: int
     cells: int
     d: int
@@ -222,7 +225,8 @@ def sphere_case(setup: BoundSetup, n_true: float) -> SphereCase:
     # the integrated cells by the nearest one (as the relief is)
     _, (iy, ix) = ndimage.distance_transform_edt(~seg_s, return_indices=True)
     log_depth = np.log(avg @ z_s[iy, ix].ravel())
-    return SphereCase(relief=make(0.0), log_depth=log_depth, n_true=float(n_true), windows=int(gi.size),
+    return SphereCase(relief=make(0.0), log_depth=log_depth, n_true=float(n_true), centres_v=cv[gi],
+                      centres_u=cu[gj], windows=int(gi.size),
                       cells=int(seg_s.sum()), d=d, camera=camera, setup=setup)
 
 
