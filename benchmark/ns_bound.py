@@ -67,7 +67,7 @@ from em3d_core.camera import Camera
 from em3d_core.errors import InputError
 
 __all__ = ["BoundSetup", "SphereCase", "BoundRow", "sphere_roi", "bound_camera", "trace_sphere",
-           "sphere_case", "index_bound", "bound_table", "format_table", "main"]
+           "sphere_case", "relief_jacobian", "index_bound", "bound_table", "format_table", "main"]
 
 FULL_W, FULL_H = 2448, 2048
 #: finite-difference step of J = d relief / d n (index units, central differences)
