@@ -44,6 +44,16 @@ deepest one, mm), the rms change of the windows' relief for dn = 0.01 (offset re
 the per-window noise that would give sigma_n = 0.01: so that a reader sees why the cue carries, or
 does not carry, the index.
 
+At the defaults (0.52 m, sigma_w 0.0044, valid share 0.47) the bound is 0.28-0.69 for a 7.5 mm
+sphere and 0.044-0.106 for a 15 mm one in 1024 px (n 1.4-1.8; the simulated fits report 0.05-0.14:
+the fit is within ~1.3x of what the cue allows), 0.009-0.022 for a 30 mm sphere on the full sensor.
+A dn of 0.01 moves the 15 mm sphere's windows by 0.02-0.05 mm rms against 2.3 mm of noise each;
+0.01 there needs a cue of 0.2-0.5 mm per window. Two approximations, both checked by
+tests/benchmark/test_ns_bound.py: the valid windows are taken as a random subset (were they the
+apex-most 47 %, the bound would be ~3x larger; the limb-most, ~1.5x), and the overlap factor
+``window_correlation`` is that of a plain mean, ~4 % conservative for the fit's J-weighted
+combination (linearized fits of 20000 draws of overlapping-window noise).
+
 Usage::
 
     python -m benchmark.ns_bound [--radius 0.0075 0.015 0.03] [--front 0.52] [--n 1.4 1.5 1.6 1.7 1.8]
