@@ -404,7 +404,8 @@ def _polarization_branch(raw: np.ndarray, camera: Camera, method: str, cfg: Reco
     """Stage 1 and the parts of stage 3 that need no depth cue: Stokes, DoLP, AoLP, signal mask, rays
     (paper method) and raw zenith; the DoLP continuity test (``dcd_downsample`` sensor pixels per
     block); with ``edges`` the watershed's edge map (:func:`_edge_strength`; used only when the cue
-    finds several depth levels, but built here, beside the cue, where a free core hides it); with
+    finds several depth levels, but built here, beside the cue, where a free core hides it; on the
+    2 x 2 blocks the watershed floods where the grid exceeds ``WATERSHED_BLOCK_PX``); with
     ``pol_vec`` :func:`_dolp_vector` of (DoLP, AoLP). Runs beside :func:`_cue_branch`; times in s."""
     t0 = time.perf_counter()
     s0, dolp, aolp, b, sat = _polarization(raw, camera, method, cfg)
@@ -420,7 +421,14 @@ def _polarization_branch(raw: np.ndarray, camera: Camera, method: str, cfg: Reco
     factor = max(1, int(round(cfg.dcd_downsample / b)))
     cont = dolp_continuity(dolp, factor=factor, threshold=cfg.gdolp_threshold,
                            dcd_threshold=cfg.dcd_threshold_px, valid=signal)
-    edge_map = _edge_strength(dolp, s0, signal) if edges else None
+    edge_map = None
+    if edges:
+        if signal.size > WATERSHED_BLOCK_PX:      # a full frame: the watershed floods 2 x 2 blocks
+            from em3d_core.continuity import block_mean
+            edge_map = _edge_strength(block_mean(dolp, 2), block_mean(s0, 2), block_share(signal, 2) > 0.5,
+                                      sigma_px=1.0)
+        else:
+            edge_map = _edge_strength(dolp, s0, signal)
     vec = _dolp_vector(dolp, aolp) if pol_vec else None
     return _PolarBranch(s0, dolp, aolp, b, signal, x, y, rays, theta_raw, cont, factor, edge_map, vec,
                         polarimetry_s=t1 - t0, continuity_s=time.perf_counter() - t1)
@@ -689,15 +697,19 @@ def _depth_markers(cue: DepthCue, shape: tuple[int, int], b: int, cfg: Reconstru
     return level[markers]
 
 
-def _edge_strength(dolp: np.ndarray, s0: np.ndarray, signal: np.ndarray) -> np.ndarray:
-    """Edge map for the watershed: gradient magnitudes of DoLP and log S0, each scaled by its median.
+def _edge_strength(dolp: np.ndarray, s0: np.ndarray, signal: np.ndarray, *, sigma_px: float = 2.0) -> np.ndarray:
+    """Edge map for the watershed: gradient magnitudes of DoLP and log S0 (Gaussian derivatives of
+    ``sigma_px`` grid pixels), each scaled by its median.
 
-    float32 (the DoLP and S0 are float32 data; the map only orders the watershed's flooding).
+    float32 (the DoLP and S0 are float32 data; the map only orders the watershed's flooding). On 2 x 2
+    block means ``sigma_px = 1`` gives the smoothing of the working grid's 2 px after the block mean
+    (variance 1/4 + 4 working pixels^2 either way); the median scaling removes the factor 2 of the
+    coarser derivatives.
     """
     top = 1e-6 * max(float(np.max(s0)), 1e-30)
 
     def scaled(img: np.ndarray) -> np.ndarray:
-        g = ndimage.gaussian_gradient_magnitude(img, 2.0)
+        g = ndimage.gaussian_gradient_magnitude(img, sigma_px)
         scale = float(median_inplace(g[signal])) if signal.any() else 1.0
         g /= np.float32(scale if scale > 0 else 1.0)
         return g
@@ -808,16 +820,20 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         labels = segments_from_mask(_resize_mask(mask, shape, camera.frame_shape, b), min_px=1)
         labels = np.where(signal, labels, 0).astype(np.int32)
     elif markers is not None and markers.max() > 1:
-        edges = pol.edges if pol.edges is not None else _edge_strength(dolp, s0, signal)
-        if not cont.continuous:
-            edges = edges + upsample_nearest(cont.discontinuity, factor, shape)
-        if signal.size > 300_000:          # a full frame: the watershed on 2x2 blocks, labels repeated back
+        if signal.size > WATERSHED_BLOCK_PX:   # a full frame: the watershed on 2x2 blocks, labels repeated back
             from em3d_core.continuity import block_mean
+            edges = (pol.edges if pol.edges is not None else
+                     _edge_strength(block_mean(dolp, 2), block_mean(s0, 2), block_share(signal, 2) > 0.5, sigma_px=1.0))
+            if not cont.continuous:
+                edges = edges + block_mean(upsample_nearest(cont.discontinuity, factor, shape), 2)
             mk = markers[::2, ::2]
-            lab2 = watershed_segments(mk, block_mean(edges, 2), block_share(signal, 2) > 0.5,
+            lab2 = watershed_segments(mk, edges, block_share(signal, 2) > 0.5,
                                       min_px=max(1, cfg.min_segment_px // 4))
             labels = np.where(signal, upsample_nearest(lab2, 2, shape), 0).astype(np.int32)
         else:
+            edges = pol.edges if pol.edges is not None else _edge_strength(dolp, s0, signal)
+            if not cont.continuous:
+                edges = edges + upsample_nearest(cont.discontinuity, factor, shape)
             labels = watershed_segments(markers, edges, signal, min_px=cfg.min_segment_px)
     elif cont.continuous:
         labels = segment(signal, np.zeros(shape, bool), min_px=cfg.min_segment_px)
@@ -1401,6 +1417,10 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     determined = fit.determined and (cfg.ns_min_chi2 <= 0 or (0.05 / fit.sigma) ** 2 >= cfg.ns_min_chi2)
     return fit.n_s, best[1], best[2], margin, determined, fit.sigma
 
+
+#: working grids of more pixels than this (a full frame) are segmented on 2 x 2 blocks: the watershed
+#: and its edge map (both single-threaded) at a quarter of the cost
+WATERSHED_BLOCK_PX = 300_000
 
 #: improved cue rescue (:func:`_rescue_sparse_segments`): agreeing windows differ by at most this
 #: (relative), and the rescue runs only where fewer than this share of the textured windows pass
