@@ -53,7 +53,8 @@ import numpy as np
 
 from em3d_core.sfp import normals_from_angles, zenith_from_dolp_diffuse
 
-__all__ = ["SignedDepth", "solve_signed_depth", "dolp_reliability", "dolp_noise_floor", "reference_field"]
+__all__ = ["SignedDepth", "solve_signed_depth", "dolp_reliability", "dolp_noise_floor", "reference_field",
+           "coherent_regions"]
 
 
 def dolp_reliability(dolp: np.ndarray, *, noise: float = 0.005) -> np.ndarray:
@@ -75,31 +76,108 @@ def dolp_noise_floor(dolp: np.ndarray, mask: np.ndarray, *, floor: float = 0.005
 
 
 def reference_field(gx: np.ndarray, gy: np.ndarray, weight: np.ndarray, *,
-                    sigmas: tuple[float, ...] = (2.0, 6.0, 18.0), min_support: float = 0.5
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    sigmas: tuple[float, ...] = (2.0, 6.0, 18.0), min_support: float = 0.5,
+                    regions: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Reliability-weighted smoothing of a vector field at the finest adequate scale.
 
     At each pixel the normalized convolution ``G_s(w g) / G_s(w)`` at the smallest ``s`` of
     ``sigmas`` where the weight in reach, ``G_s(w) / G_s(1)``, exceeds ``min_support`` (else the
     largest): where the polarization is noise (a frontal apex) the reference comes from the
     reliable surroundings, elsewhere from the pixel's neighbourhood.
+
+    ``regions`` (int labels, 0 = none; :func:`coherent_regions`): a labelled region's pixels are
+    smoothed with that region's pixels only, so that the field of one face does not spill across
+    the edge where it turns against its neighbour's (a ridge between a weakly and a strongly
+    polarized face: the strong face's slopes would outweigh the weak face's over the largest scale);
+    unlabelled pixels (small, incoherent patches) are smoothed over every pixel.
     """
     from scipy import ndimage
 
     wv = np.nan_to_num(np.asarray(weight, dtype=np.float64))
-    one = (wv > 0).astype(float)
-    outx = np.zeros(wv.shape)
-    outy = np.zeros(wv.shape)
-    done = np.zeros(wv.shape, bool)
-    for k, sg in enumerate(sigmas):
-        sw = ndimage.gaussian_filter(wv, sg)
-        s1 = np.maximum(ndimage.gaussian_filter(one, sg), 1e-12)
-        fx = ndimage.gaussian_filter(wv * np.nan_to_num(gx), sg) / np.maximum(sw, 1e-12)
-        fy = ndimage.gaussian_filter(wv * np.nan_to_num(gy), sg) / np.maximum(sw, 1e-12)
-        take = ~done & ((sw / s1 > min_support) | (k == len(sigmas) - 1))
-        outx[take], outy[take] = fx[take], fy[take]
-        done |= take
+    gx, gy = np.nan_to_num(gx), np.nan_to_num(gy)
+
+    def smooth(wv: np.ndarray, inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        one = inside.astype(float)
+        outx = np.zeros(wv.shape)
+        outy = np.zeros(wv.shape)
+        done = np.zeros(wv.shape, bool)
+        for k, sg in enumerate(sigmas):
+            sw = ndimage.gaussian_filter(wv, sg)
+            s1 = np.maximum(ndimage.gaussian_filter(one, sg), 1e-12)
+            fx = ndimage.gaussian_filter(wv * gx, sg) / np.maximum(sw, 1e-12)
+            fy = ndimage.gaussian_filter(wv * gy, sg) / np.maximum(sw, 1e-12)
+            take = ~done & ((sw / s1 > min_support) | (k == len(sigmas) - 1))
+            outx[take], outy[take] = fx[take], fy[take]
+            done |= take
+        return outx, outy
+
+    outx, outy = smooth(wv, wv > 0)
+    if regions is not None:
+        for r in range(1, int(np.max(regions, initial=0)) + 1):
+            inside = regions == r
+            if not inside.any():
+                continue
+            rx, ry = smooth(np.where(inside, wv, 0.0), inside & (wv > 0))
+            outx[inside], outy[inside] = rx[inside], ry[inside]
     return outx, outy
+
+
+def coherent_regions(gx: np.ndarray, gy: np.ndarray, mask: np.ndarray, *, min_cells: int,
+                     min_ratio: float = 1.5) -> np.ndarray:
+    """Faces of a vector field that turn against a differently steep neighbour: (h, w) int labels
+    1..K, 0 elsewhere.
+
+    The connected components of ``mask`` under 4-neighbour links whose vectors agree
+    (``g_i . g_j > 0``) of at least ``min_cells`` cells (smaller ones -- noise patches, a frontal
+    apex -- are not faces). A ridge or valley whose faces share the polarization axis turns the
+    signed slopes by pi and separates two components; two such neighbours are labelled only where
+    their median magnitudes differ by ``min_ratio`` or more (a weakly and a strongly polarized face,
+    whose smoothing together would shift the turn into the weak face). Neighbours of about equal
+    magnitude -- a symmetric ridge, or a patch of the wrong sign inside one face, which the
+    surroundings are to correct -- stay 0.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    m = np.asarray(mask, bool)
+    n = int(m.sum())
+    lab = np.zeros(m.shape, int)
+    if n == 0:
+        return lab
+    idx = np.full(m.shape, -1)
+    idx[m] = np.arange(n)
+    gx, gy = np.nan_to_num(gx), np.nan_to_num(gy)
+    ii, jj = [], []
+    for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
+        ok = m[a] & m[b] & (gx[a] * gx[b] + gy[a] * gy[b] > 0)
+        ii.append(idx[a][ok])
+        jj.append(idx[b][ok])
+    i, j = np.concatenate(ii), np.concatenate(jj)
+    _, comp = connected_components(coo_matrix((np.ones(i.size), (i, j)), shape=(n, n)), directed=False)
+    sizes = np.bincount(comp)
+    big = sizes >= max(1, int(min_cells))
+    mag = np.hypot(gx[m], gy[m])
+    order = np.argsort(comp, kind="stable")
+    starts = np.searchsorted(comp[order], np.arange(sizes.size))
+    med = np.array([np.median(mag[order[a:a + c]]) for a, c in zip(starts, sizes)])
+    # opposed links between two large components of unequal steepness: both are faces
+    pairs = set()
+    for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
+        ok = m[a] & m[b]
+        ca, cb = comp[idx[a][ok]], comp[idx[b][ok]]
+        sel = (ca != cb) & big[ca] & big[cb]
+        pairs.update(zip(ca[sel].tolist(), cb[sel].tolist()))
+    face = np.zeros(sizes.size, bool)
+    for a, b in pairs:
+        lo, hi = sorted((med[a], med[b]))
+        if hi >= min_ratio * max(lo, 1e-12):
+            face[a] = face[b] = True
+    new = np.zeros(sizes.size, int)
+    new[face] = np.arange(1, int(face.sum()) + 1)
+    lab[m] = new[comp]
+    return lab
 
 
 @dataclass(frozen=True)

@@ -1179,7 +1179,7 @@ def _joint_solver(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: n
     computed.
     """
     from em3d_core.continuity import block_mean
-    from em3d_core.polarization_depth import (dolp_noise_floor, dolp_reliability, reference_field,
+    from em3d_core.polarization_depth import (coherent_regions, dolp_noise_floor, dolp_reliability, reference_field,
                                               solve_signed_depth)
 
     h, w = labels.shape
@@ -1247,9 +1247,14 @@ def _joint_solver(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: n
         hard = np.where(np.nan_to_num(res.sign) >= 0, 1.0, -1.0)
         tan_t = np.tan(np.minimum(zenith_from_dolp_diffuse(np.clip(np.nan_to_num(dolp_s), 0, 1), cfg.initial_ns),
                                   np.radians(80.0)))
-        rx, ry = reference_field(np.where(good, hard * tan_t * np.cos(phi0_s), 0.0),
-                                 np.where(good, hard * tan_t * np.sin(phi0_s), 0.0),
-                                 np.where(good, dolp_reliability(dolp_s, noise=noise), 0.0))
+        gx_s = np.where(good, hard * tan_t * np.cos(phi0_s), 0.0)
+        gy_s = np.where(good, hard * tan_t * np.sin(phi0_s), 0.0)
+        # (a face that turns against a differently steep neighbour -- a box's ridge between a weakly
+        # and a strongly polarized face -- is smoothed on its own: the strong face's slopes outweighed
+        # the weak one's over the largest scale and flipped a band of it, ~290 px on a full frame)
+        faces = coherent_regions(gx_s, gy_s, good, min_cells=max(16, int(FACE_MIN_SHARE * good.sum())))
+        rx, ry = reference_field(gx_s, gy_s, np.where(good, dolp_reliability(dolp_s, noise=noise), 0.0),
+                                 regions=faces)
         rx, ry = rx * seg_s, ry * seg_s
         # fill beyond the solved cells (nearest), then bilinear to the working grid
         _, (iy, ix) = ndimage.distance_transform_edt(~seg_s, return_indices=True)
@@ -1278,6 +1283,11 @@ def _joint_solver(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: n
         return res.misfit
 
     return one
+
+
+#: joint solve's reference field: the smallest face (share of the segment's solve cells) smoothed on
+#: its own (:func:`em3d_core.polarization_depth.coherent_regions`)
+FACE_MIN_SHARE = 0.05
 
 
 def _map_parallel(fn, items: list, *, call: bool = False) -> list:

@@ -86,3 +86,51 @@ def test_occluding_contour_alone_makes_the_sphere_convex():
     sel = hit & (theta > np.radians(5))
     chosen = np.where(res.sign > 0, aolp, aolp + np.pi)
     assert np.mean(np.cos(chosen - phi)[sel] > 0) > 0.97
+
+
+def _ridge(h=40, w=60, crease=40, weak=(-0.58, 0.25), strong=(2.0, 0.9)):
+    """Signed slope field (x components) and reliabilities of a ridge along a column: a weakly
+    polarized face (slope -tan 30 deg, low weight) left of ``crease``, a strongly polarized one
+    (slope tan 63 deg, high weight) right of it; the polarization axis is the same on both."""
+    gx = np.where(np.arange(w) < crease, weak[0], strong[0]) * np.ones((h, 1))
+    wt = np.where(np.arange(w) < crease, weak[1], strong[1]) * np.ones((h, 1))
+    return gx, np.zeros((h, w)), wt
+
+
+def test_reference_field_keeps_a_ridge_between_unequal_faces_where_it_is():
+    """The weak face's low reliability sends its smoothing to the largest scale; smoothed with the
+    strong face there, a band of it turned to the strong face's direction (the full-frame S18 boxes:
+    ~290 px of the front face flipped, azimuth accuracy 0.77). Smoothed face by face it is not."""
+    from em3d_core.polarization_depth import coherent_regions, reference_field
+
+    gx, gy, wt = _ridge()
+    mask = np.ones(gx.shape, bool)
+    faces = coherent_regions(gx, gy, mask, min_cells=50)
+    assert set(np.unique(faces)) == {1, 2}
+    assert np.all(faces[:, :40] == faces[0, 0]) and np.all(faces[:, 40:] == faces[0, -1])
+    rx, _ = reference_field(gx, gy, wt, regions=faces)
+    assert np.all(rx[:, :40] < 0) and np.all(rx[:, 40:] > 0)
+    old, _ = reference_field(gx, gy, wt)                     # all cells smoothed together
+    flipped = np.flatnonzero(np.all(old[:, :40] > 0, axis=0))
+    assert flipped.size >= 10                                # the band the regions prevent
+
+
+@pytest.mark.parametrize("case", ["symmetric ridge", "wrong patch"])
+def test_coherent_regions_leave_equal_neighbours_to_the_common_smoothing(case):
+    """Neighbours of about equal steepness are no faces: across a symmetric ridge the common smoothing
+    turns at the ridge anyway, and a patch of the wrong sign inside one face (the solve's noise) must
+    still be outvoted by its surroundings."""
+    from em3d_core.polarization_depth import coherent_regions, reference_field
+
+    if case == "symmetric ridge":
+        gx, gy, wt = _ridge(weak=(-1.0, 0.9), strong=(1.0, 0.9), crease=30)
+    else:
+        gx, gy, wt = np.ones((40, 60)), np.zeros((40, 60)), np.full((40, 60), 0.3)
+        gx[10:22, 20:32] = -1.0                              # 144 cells, a large patch
+    faces = coherent_regions(gx, gy, np.ones(gx.shape, bool), min_cells=50)
+    assert not faces.any()
+    rx, _ = reference_field(gx, gy, wt, regions=faces)
+    if case == "symmetric ridge":
+        assert np.all(rx[:, :29] < 0) and np.all(rx[:, 31:] > 0)
+    else:
+        assert np.all(rx[13:19, 23:29] > 0)                  # the patch's core follows the face

@@ -305,3 +305,30 @@ def test_zeniths_and_normals_are_the_straightforward_ones(sphere):
     ok = np.isfinite(theta) & np.isfinite(phi)
     np.testing.assert_allclose(res.normals[ok], normals_from_angles(theta[ok], phi[ok], view_dirs=rays[ok]),
                                atol=1e-6)
+
+
+def test_simulated_box_ridge_keeps_both_faces_azimuths(tmp_path, psf_stack):
+    """S18's wooden box through a 1024 px window across its vertical ridge (Mitsuba, 4 spp): the front
+    face (30 deg, DoLP ~0.02) and the side face (60 deg, DoLP ~0.12) are one continuous segment. The
+    joint solve's signs turn at the ridge; its reference field smoothed the weak face with the strong
+    one and flipped a band of the front face (measured before: azimuth 0.747, depth 0.568 %; after:
+    0.948, 0.236 %)."""
+    from pathlib import Path
+
+    from conftest import HAS_MITSUBA
+    if not HAS_MITSUBA:
+        pytest.skip("mitsuba not installed (pip install 'em3d[sim]')")
+    from em3d_core.camera import load_camera
+    from em3d_core.io import read_raw
+    from em3d_core.metrics import score
+    from em3d_sim.simulate import simulate_scene
+
+    root = Path(__file__).resolve().parents[2]
+    simulate_scene(root / "scenes" / "s18_wood_box.toml", tmp_path / "sim", spp=4, roi=(1128, 512, 1024, 1024),
+                   psf_stack=psf_stack, progress=False)
+    cam = load_camera(tmp_path / "sim" / "camera.toml")
+    res = reconstruct(read_raw(tmp_path / "sim" / "raw.png"), cam, method="improved")
+    save_result(res, tmp_path / "rec", figures=False)
+    m = score(tmp_path / "rec", tmp_path / "sim")
+    assert m["azimuth"]["accuracy"] > 0.93, m["azimuth"]
+    assert m["depth"]["normalized_error"] < 0.0035, m["depth"]
