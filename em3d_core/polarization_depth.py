@@ -157,10 +157,12 @@ def coherent_regions(gx: np.ndarray, gy: np.ndarray, mask: np.ndarray, *, min_ce
     _, comp = connected_components(coo_matrix((np.ones(i.size), (i, j)), shape=(n, n)), directed=False)
     sizes = np.bincount(comp)
     big = sizes >= max(1, int(min_cells))
+    if big.sum() < 2:
+        return lab
     mag = np.hypot(gx[m], gy[m])
-    order = np.argsort(comp, kind="stable")
-    starts = np.searchsorted(comp[order], np.arange(sizes.size))
-    med = np.array([np.median(mag[order[a:a + c]]) for a, c in zip(starts, sizes)])
+    med = np.zeros(sizes.size)
+    for c in np.flatnonzero(big):                       # (a few: each holds >= min_cells cells)
+        med[c] = np.median(mag[comp == c])
     # opposed links between two large components of unequal steepness: both are faces
     pairs = set()
     for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
