@@ -123,12 +123,14 @@ def reference_field(gx: np.ndarray, gy: np.ndarray, weight: np.ndarray, *,
 
 
 def coherent_regions(gx: np.ndarray, gy: np.ndarray, mask: np.ndarray, *, min_cells: int,
-                     min_ratio: float = 1.5) -> np.ndarray:
+                     min_ratio: float = 1.5, min_cos: float = 0.5) -> np.ndarray:
     """Faces of a vector field that turn against a differently steep neighbour: (h, w) int labels
     1..K, 0 elsewhere.
 
-    The connected components of ``mask`` under 4-neighbour links whose vectors agree
-    (``g_i . g_j > 0``) of at least ``min_cells`` cells (smaller ones -- noise patches, a frontal
+    The connected components of ``mask`` under 4-neighbour links whose vectors agree (their angle's
+    cosine above ``min_cos``: 60 deg by default; with any positive dot product a ridge between faces
+    of different polarization axes stayed linked through the blurred cells along it, whose vectors
+    turn by less than 90 deg per step) of at least ``min_cells`` cells (smaller ones -- noise patches, a frontal
     apex -- are not faces). A ridge or valley whose faces share the polarization axis turns the
     signed slopes by pi and separates two components; two such neighbours are labelled only where
     their median magnitudes differ by ``min_ratio`` or more (a weakly and a strongly polarized face,
@@ -150,7 +152,8 @@ def coherent_regions(gx: np.ndarray, gy: np.ndarray, mask: np.ndarray, *, min_ce
     ii, jj = [], []
     for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
                  ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
-        ok = m[a] & m[b] & (gx[a] * gx[b] + gy[a] * gy[b] > 0)
+        ok = m[a] & m[b] & (gx[a] * gx[b] + gy[a] * gy[b]
+                            > min_cos * np.hypot(gx[a], gy[a]) * np.hypot(gx[b], gy[b]))
         ii.append(idx[a][ok])
         jj.append(idx[b][ok])
     i, j = np.concatenate(ii), np.concatenate(jj)

@@ -134,3 +134,24 @@ def test_coherent_regions_leave_equal_neighbours_to_the_common_smoothing(case):
         assert np.all(rx[:, :29] < 0) and np.all(rx[:, 31:] > 0)
     else:
         assert np.all(rx[13:19, 23:29] > 0)                  # the patch's core follows the face
+
+
+def test_coherent_regions_cut_a_ridge_between_different_polarization_axes():
+    """Faces whose AoLP axes differ (S17's box at 35 deg: 0.5 rad) turn their signed slopes by pi - 0.5
+    across the ridge; the blurred cells along it point anywhere, and with any positive dot product
+    as the link they chained the two faces into one region (full-frame S17 plastic, pose 1:
+    azimuth 0.82). Links need the vectors within 60 deg."""
+    from em3d_core.polarization_depth import coherent_regions
+
+    rng = np.random.default_rng(0)
+    h, w, c = 40, 60, 40
+    ang = np.broadcast_to(np.where(np.arange(w) < c, 2.5 + np.pi, 3.0), (h, w)).copy()
+    mag = np.broadcast_to(np.where(np.arange(w) < c, 0.8, 1.5), (h, w)).copy()
+    ang[:, c - 1:c + 1] = rng.uniform(0, 2 * np.pi, (h, 2))      # the ridge's blurred cells
+    mag[:, c - 1:c + 1] = 0.3
+    gx, gy = mag * np.cos(ang), mag * np.sin(ang)
+    mask = np.ones((h, w), bool)
+    assert not coherent_regions(gx, gy, mask, min_cells=50, min_cos=0.0).any()
+    faces = coherent_regions(gx, gy, mask, min_cells=50)
+    assert np.all(faces[:, :c - 2] == faces[0, 0]) and np.all(faces[:, c + 2:] == faces[0, -1])
+    assert faces[0, 0] != faces[0, -1] and faces[0, 0] > 0 and faces[0, -1] > 0
