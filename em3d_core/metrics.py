@@ -28,6 +28,10 @@ MIN_AZIMUTH_ZENITH_DEG = 5.0
 #: |n_s - true index| above which a claimed index is a wrong material cue (the material table's
 #: default tolerance, Reconstruction.material_tolerance)
 WRONG_INDEX = 0.03
+#: true zeniths (degrees) over which the index that the simulated DoLP holds is fitted
+#: (:func:`dolp_index`): below, Eq. 2 barely depends on the index; above, the renderer's pixel
+#: footprints straddle the object's silhouette
+DOLP_INDEX_ZENITH_DEG = (20.0, 75.0)
 #: the material name the simulator records for an inline (unnamed) material: no verdict for it
 INLINE_MATERIAL = "inline"
 _PURE = 1.0 - 1e-6
@@ -282,7 +286,8 @@ def match_segments(labels: np.ndarray | None, segments: list[dict[str, Any]], ob
 
 def object_metrics(recon: Recon, truth: Truth) -> list[dict[str, Any]]:
     """Per truth object: depth errors on its pixels, n_s (pixel-weighted over its segments) and its
-    error against the object's true index, and the material verdict.
+    error against the object's true index (``n_s_error``) and against the index its simulated DoLP
+    holds (``n_s_dolp``, ``n_s_error_dolp``; NaN without one), and the material verdict.
 
     ``material_verdict`` is ``"correct"`` when the guessed material name equals the object's,
     ``"unknown"`` when the reconstruction said so (or gave no guess), ``"wrong"`` otherwise, and
@@ -309,6 +314,10 @@ def object_metrics(recon: Recon, truth: Truth) -> list[dict[str, Any]]:
         good = np.isfinite(ns)
         row["n_s"] = float(np.sum(ns[good] * wts[good]) / np.sum(wts[good])) if good.any() else float("nan")
         row["n_s_error"] = abs(row["n_s"] - row["ior"]) if np.isfinite(row["n_s"]) else float("nan")
+        # the index the simulated DoLP holds (what a perfect Eq.-2 method reports) and the error against it
+        row["n_s_dolp"] = as_float(obj.get("n_s_dolp"))
+        row["n_s_error_dolp"] = (abs(row["n_s"] - row["n_s_dolp"]) if np.isfinite(row["n_s"])
+                                 and np.isfinite(row["n_s_dolp"]) else float("nan"))
         # a claimed index farther from the truth than a material's tolerance (a wrong material cue):
         # 1, else 0 (no claim, or a close one); NaN for an object without a true index
         row["n_s_wrong"] = (float(np.isfinite(row["n_s"]) and row["n_s_error"] > WRONG_INDEX)
@@ -351,9 +360,63 @@ def score_arrays(recon: Recon, truth: Truth, *, min_zenith_deg: float = MIN_AZIM
     return out
 
 
+def dolp_index(dolp: np.ndarray, zenith_rad: np.ndarray, *, ns_min: float = 1.05, ns_max: float = 4.0,
+               zenith_deg: tuple[float, float] = DOLP_INDEX_ZENITH_DEG, max_samples: int = 200_000) -> float:
+    """The surface index whose Eq. 2 (diffuse DoLP) best explains ``dolp`` at the true zeniths.
+
+    Least squares in DoLP over the pixels whose zenith lies in ``zenith_deg`` (bounded scalar search to
+    1e-4; evenly subsampled to ``max_samples``). On the simulator's noiseless pinhole Stokes this is the
+    n_s that a perfect Eq.-2 method would report: the index the rendered DoLP actually holds, which for
+    a BSDF that is not Eq. 2 (a layered plastic, a rough dielectric) differs from its ior. NaN with
+    fewer than 100 such pixels.
+    """
+    from scipy.optimize import minimize_scalar
+
+    from em3d_core.sfp import dolp_diffuse
+
+    d = np.asarray(dolp, float).ravel()
+    t = np.asarray(zenith_rad, float).ravel()
+    lo, hi = np.radians(zenith_deg[0]), np.radians(zenith_deg[1])
+    ok = np.isfinite(d) & np.isfinite(t) & (t >= lo) & (t <= hi)
+    if ok.sum() < 100:
+        return float("nan")
+    d, t = d[ok], t[ok]
+    step = max(1, d.size // max_samples)
+    d, t = d[::step], t[::step]
+    res = minimize_scalar(lambda n: float(np.mean((dolp_diffuse(t, n) - d) ** 2)), bounds=(ns_min, ns_max),
+                          method="bounded", options={"xatol": 1e-4})
+    return float(res.x)
+
+
 # ------------------------------------------------------------------------------------------- I/O
+def _objects_dolp_index(d: Path, normals: np.ndarray, ids: np.ndarray, mask: np.ndarray,
+                        objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``objects`` with ``n_s_dolp`` (:func:`dolp_index` of each object's pixels) from the simulation's
+    noiseless pinhole Stokes (``stokes.exr`` S0, S1, S2) and the true zeniths about the camera's rays
+    (``camera.toml``); the objects unchanged where either file is missing."""
+    if not ((d / "stokes.exr").is_file() and (d / "camera.toml").is_file()):
+        return objects
+    from em3d_core.camera import load_camera
+
+    st = read_exr(d / "stokes.exr", required=("S0", "S1", "S2"))
+    s0 = np.asarray(st["S0"], float)
+    if s0.shape != ids.shape:
+        raise InputError(f"stokes.exr is {s0.shape}, truth.exr is {ids.shape}", path=d / "stokes.exr")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dolp = np.where(s0 > 0, np.hypot(np.asarray(st["S1"], float), np.asarray(st["S2"], float)) / s0, np.nan)
+    x, y = load_camera(d / "camera.toml").pixel_rays()
+    cos_t = -(normals[..., 0] * x + normals[..., 1] * y + normals[..., 2]) / np.sqrt(x * x + y * y + 1.0)
+    zenith = np.arccos(np.clip(cos_t, -1.0, 1.0))
+    out = []
+    for obj in objects:
+        px = (ids == int(obj["id"])) & mask
+        out.append({**obj, "n_s_dolp": dolp_index(dolp[px], zenith[px])})
+    return out
+
+
 def load_truth(truth_dir: str | Path) -> Truth:
-    """Read ``truth.exr`` and ``meta.json`` of a simulation directory."""
+    """Read ``truth.exr`` and ``meta.json`` of a simulation directory (and, where the simulation wrote
+    them, ``stokes.exr`` and ``camera.toml``: each object's ``n_s_dolp``, :func:`dolp_index`)."""
     d = Path(truth_dir)
     if not d.is_dir():
         raise InputError("not a directory (expected the output of em3d simulate)", path=d)
@@ -365,7 +428,8 @@ def load_truth(truth_dir: str | Path) -> Truth:
     normals = np.stack([ch["N.X"], ch["N.Y"], ch["N.Z"]], axis=-1).astype(float)
     ids = np.rint(np.nan_to_num(ch["material"], nan=-1.0)).astype(int)
     mask = (ch["mask"] > 0.5) & np.isfinite(z)
-    return Truth(z=z, normals=normals, object_id=ids, mask=mask, objects=list(objects))
+    objects = _objects_dolp_index(d, normals, ids, mask, list(objects))
+    return Truth(z=z, normals=normals, object_id=ids, mask=mask, objects=objects)
 
 
 def load_recon(recon_dir: str | Path) -> Recon:
@@ -413,7 +477,8 @@ def flat_metrics(metrics: dict[str, Any]) -> dict[str, float]:
             flat[f"{group}.{k}"] = v
     flat["material_accuracy"] = metrics.get("material_accuracy", float("nan"))
     for o in metrics.get("objects", []):
-        for k in ("n_s", "n_s_error", "n_s_wrong", "normalized_depth_error", "completeness"):
+        for k in ("n_s", "n_s_error", "n_s_wrong", "n_s_dolp", "n_s_error_dolp", "normalized_depth_error",
+                  "completeness"):
             flat[f"objects.{o['name']}.{k}"] = o.get(k, float("nan"))
     return flat
 

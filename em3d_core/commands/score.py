@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
+import numpy as np
 
 from em3d_core.io import prepare_out_dir, write_json
 from em3d_core.metrics import as_float
@@ -23,7 +24,10 @@ def format_metrics(m: dict) -> str:
         lines.append(f"azimuth disambiguation: {100 * as_float(m['azimuth']['accuracy']):.1f} % of "
                      f"{m['azimuth']['n']} px")
     for o in (o for o in m.get("objects", []) if o.get("score", True)):
-        lines.append(f"object {o['name']!r} ({o['material']}, ior {as_float(o['ior']):.3f}): n_s {as_float(o['n_s']):.4f} "
+        dolp = (f", its DoLP's Eq.-2 index {as_float(o['n_s_dolp']):.3f}" if np.isfinite(as_float(o.get("n_s_dolp")))
+                else "")
+        lines.append(f"object {o['name']!r} ({o['material']}, ior {as_float(o['ior']):.3f}{dolp}): "
+                     f"n_s {as_float(o['n_s']):.4f} "
                      f"(error {as_float(o['n_s_error']):.4f}), guess {o['material_guess']} -> {o['material_verdict']}, "
                      f"depth error {100 * as_float(o['normalized_depth_error']):.3f} %")
     return "\n".join(lines)

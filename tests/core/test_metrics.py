@@ -250,3 +250,45 @@ def test_a_wrong_index_is_flagged_and_declining_is_not():
         rows = {o["name"]: o for o in m["objects"]}
         assert rows["plastic_box"]["n_s_wrong"] == wrong and rows["iron_box"]["n_s_wrong"] == 0.0
         assert flat_metrics(m)["objects.plastic_box.n_s_wrong"] == wrong
+
+
+@pytest.mark.parametrize("n_true", [1.3, 1.52, 1.8])
+def test_dolp_index_recovers_the_index_of_an_eq2_field(rng, n_true):
+    """The index a DoLP field holds at known zeniths (Eq. 2 least squares, zeniths 20-75 deg); too few
+    usable pixels give NaN."""
+    from em3d_core.metrics import dolp_index
+    from em3d_core.sfp import dolp_diffuse
+
+    theta = np.radians(rng.uniform(0.0, 85.0, 5000))
+    assert dolp_index(dolp_diffuse(theta, n_true), theta) == pytest.approx(n_true, abs=2e-4)
+    assert np.isnan(dolp_index(dolp_diffuse(theta[:150], n_true), np.radians(np.full(150, 10.0))))
+
+
+def test_score_reports_the_index_the_simulated_dolp_holds(tmp_path):
+    """With the simulation's stokes.exr and camera.toml beside truth.exr, each object gets n_s_dolp (Eq. 2
+    of its pinhole DoLP at the true zeniths about the camera's rays, perspective) and n_s_error_dolp."""
+    from em3d_core.camera import camera_to_toml, preset_camera
+    from em3d_core.sfp import dolp_diffuse
+
+    cam = preset_camera("em3d-prototype").with_roi((1096, 896, 64, 48))
+    h, w = cam.frame_shape
+    x, y = cam.pixel_rays()
+    d = np.stack([x, y, np.ones_like(x)], -1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    # a plane tilted 40 deg about the vertical axis: zeniths about the rays differ from 40 deg off axis
+    n = np.broadcast_to(np.array([np.sin(np.radians(40.0)), 0.0, -np.cos(np.radians(40.0))]), (h, w, 3))
+    theta = np.arccos(np.clip(-np.sum(n * d, axis=-1), -1, 1))
+    s0 = np.ones((h, w))
+    rho = dolp_diffuse(theta, 1.62)
+    sim, rec = tmp_path / "sim", tmp_path / "rec"
+    write_exr(sim / "truth.exr", {"Z": np.full((h, w), 0.6), "N.X": n[..., 0], "N.Y": n[..., 1], "N.Z": n[..., 2],
+                                  "ior": np.full((h, w), 1.5), "material": np.zeros((h, w)), "mask": np.ones((h, w))})
+    write_exr(sim / "stokes.exr", {"S0": s0, "S1": rho * s0, "S2": np.zeros((h, w))})
+    (sim / "camera.toml").write_text(camera_to_toml(cam))
+    write_json(sim / "meta.json", {"objects": [{"id": 0, "name": "plane", "material": "inline", "ior": 1.5,
+                                                "score": True}]})
+    write_exr(rec / "depth.exr", {"Z": np.full((h, w), 0.6)})
+    write_json(rec / "result.json", {"segments": [{"label": 1, "n_s": 1.60, "pixels": h * w}]})
+    o = score(rec, sim)["objects"][0]
+    assert o["n_s_dolp"] == pytest.approx(1.62, abs=1e-3)
+    assert o["n_s_error"] == pytest.approx(0.10, abs=1e-6) and o["n_s_error_dolp"] == pytest.approx(0.02, abs=1e-3)

@@ -332,3 +332,6 @@ def test_simulated_box_ridge_keeps_both_faces_azimuths(tmp_path, psf_stack):
     m = score(tmp_path / "rec", tmp_path / "sim")
     assert m["azimuth"]["accuracy"] > 0.93, m["azimuth"]
     assert m["depth"]["normalized_error"] < 0.0035, m["depth"]
+    # the simulator's diffuse_polarized BSDF is Eq. 2: its noiseless DoLP holds the box's ior
+    box = next(o for o in m["objects"] if o["name"] == "box")
+    assert box["n_s_dolp"] == pytest.approx(1.56, abs=0.003), box
