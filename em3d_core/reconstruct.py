@@ -421,14 +421,7 @@ def _polarization_branch(raw: np.ndarray, camera: Camera, method: str, cfg: Reco
     factor = max(1, int(round(cfg.dcd_downsample / b)))
     cont = dolp_continuity(dolp, factor=factor, threshold=cfg.gdolp_threshold,
                            dcd_threshold=cfg.dcd_threshold_px, valid=signal)
-    edge_map = None
-    if edges:
-        if signal.size > WATERSHED_BLOCK_PX:      # a full frame: the watershed floods 2 x 2 blocks
-            from em3d_core.continuity import block_mean
-            edge_map = _edge_strength(block_mean(dolp, 2), block_mean(s0, 2), block_share(signal, 2) > 0.5,
-                                      sigma_px=1.0)
-        else:
-            edge_map = _edge_strength(dolp, s0, signal)
+    edge_map = _watershed_edges(dolp, s0, signal) if edges else None
     vec = _dolp_vector(dolp, aolp) if pol_vec else None
     return _PolarBranch(s0, dolp, aolp, b, signal, x, y, rays, theta_raw, cont, factor, edge_map, vec,
                         polarimetry_s=t1 - t0, continuity_s=time.perf_counter() - t1)
@@ -724,6 +717,15 @@ def _edge_strength(dolp: np.ndarray, s0: np.ndarray, signal: np.ndarray, *, sigm
     return out
 
 
+def _watershed_edges(dolp: np.ndarray, s0: np.ndarray, signal: np.ndarray) -> np.ndarray:
+    """The watershed's edge map (:func:`_edge_strength`) on the grid it floods: the working grid, or
+    its 2 x 2 blocks where the grid exceeds ``WATERSHED_BLOCK_PX`` (a full frame)."""
+    if signal.size <= WATERSHED_BLOCK_PX:
+        return _edge_strength(dolp, s0, signal)
+    from em3d_core.continuity import block_mean
+    return _edge_strength(block_mean(dolp, 2), block_mean(s0, 2), block_share(signal, 2) > 0.5, sigma_px=1.0)
+
+
 def _resize_mask(mask: np.ndarray, shape: tuple[int, int], frame_shape: tuple[int, int], binning: int) -> np.ndarray:
     m = np.asarray(mask)
     if m.ndim == 3:
@@ -820,10 +822,9 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         labels = segments_from_mask(_resize_mask(mask, shape, camera.frame_shape, b), min_px=1)
         labels = np.where(signal, labels, 0).astype(np.int32)
     elif markers is not None and markers.max() > 1:
+        edges = pol.edges if pol.edges is not None else _watershed_edges(dolp, s0, signal)
         if signal.size > WATERSHED_BLOCK_PX:   # a full frame: the watershed on 2x2 blocks, labels repeated back
             from em3d_core.continuity import block_mean
-            edges = (pol.edges if pol.edges is not None else
-                     _edge_strength(block_mean(dolp, 2), block_mean(s0, 2), block_share(signal, 2) > 0.5, sigma_px=1.0))
             if not cont.continuous:
                 edges = edges + block_mean(upsample_nearest(cont.discontinuity, factor, shape), 2)
             mk = markers[::2, ::2]
@@ -831,7 +832,6 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
                                       min_px=max(1, cfg.min_segment_px // 4))
             labels = np.where(signal, upsample_nearest(lab2, 2, shape), 0).astype(np.int32)
         else:
-            edges = pol.edges if pol.edges is not None else _edge_strength(dolp, s0, signal)
             if not cont.continuous:
                 edges = edges + upsample_nearest(cont.discontinuity, factor, shape)
             labels = watershed_segments(markers, edges, signal, min_px=cfg.min_segment_px)
