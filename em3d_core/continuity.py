@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["Continuity", "block_mean", "dolp_continuity"]
+__all__ = ["Continuity", "block_mean", "block_share", "block_count", "block_mean_over", "dolp_continuity"]
 
 _EIGHT = np.ones((3, 3), bool)
 
@@ -61,19 +61,34 @@ def block_mean(img: np.ndarray, factor: int, *, valid: np.ndarray | None = None)
     if valid is None and np.isfinite(a.sum()):
         return _block_sum(a, f) / (f * f)
     ok = np.isfinite(a) if valid is None else (np.asarray(valid, bool)[:h * f, :w * f] & np.isfinite(a))
-    s = _block_sum(np.where(ok, a, 0.0), f)
-    c = _block_sum(ok.view(np.uint8), f)
+    return block_mean_over(a, ok, block_count(ok, f), f)
+
+
+def block_count(mask: np.ndarray, factor: int) -> np.ndarray:
+    """float64 number of ``mask`` pixels in each ``factor`` x ``factor`` block (the edge remainder is
+    dropped), from the counts of the uint8 view (no float copy of the mask)."""
+    m = np.asarray(mask, bool)
+    f = int(factor)
+    h, w = m.shape[0] // f, m.shape[1] // f
+    return _block_sum(m[:h * f, :w * f].view(np.uint8), f)
+
+
+def block_mean_over(img: np.ndarray, mask: np.ndarray, count: np.ndarray, factor: int) -> np.ndarray:
+    """Mean of ``img`` over the ``mask`` pixels of each block, NaN where a block has none.
+
+    ``img`` and ``mask`` are (H, W) with H, W multiples of ``factor``, ``img`` finite on ``mask``;
+    ``count`` is :func:`block_count` of ``mask`` (computed once for several maps over one mask).
+    """
+    s = _block_sum(np.where(mask, img, 0.0), int(factor))
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(c > 0, s / np.maximum(c, 1), np.nan)
+        return np.where(count > 0, s / np.maximum(count, 1), np.nan)
 
 
 def block_share(mask: np.ndarray, factor: int) -> np.ndarray:
     """``block_mean(mask.astype(float), factor)`` of a boolean mask (the same values), without the
     float64 copy of the full mask: counts of the uint8 view."""
-    m = np.asarray(mask, bool)
     f = int(factor)
-    h, w = m.shape[0] // f, m.shape[1] // f
-    return _block_sum(m[:h * f, :w * f].view(np.uint8), f) / (f * f)
+    return block_count(mask, f) / (f * f)
 
 
 def _block_sum(a: np.ndarray, f: int) -> np.ndarray:
