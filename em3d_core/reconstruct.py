@@ -80,7 +80,8 @@ from em3d_core import stokes as st
 from em3d_core.camera import Camera, Reconstruction
 from em3d_core.completion import (complete_depth, median_inplace, reject_far_from_median, reject_outliers,
                                   rescue_agreeing)
-from em3d_core.continuity import Continuity, block_share, dolp_continuity
+from em3d_core.continuity import (Continuity, block_count, block_mean, block_mean_over, block_share,
+                                  dolp_continuity)
 from em3d_core.depth_cue import DepthCue, diffraction_depth, s0_sliding_sum
 from em3d_core.disambiguation import (choose_family, depth_normals, reference_angles, reference_vector,
                                       resolve_azimuth, wrap_angle)
@@ -219,37 +220,14 @@ def _grid_rays(camera: Camera, shape: tuple[int, int], binning: int, *, rows: sl
     return x, y, np.moveaxis(planes, 0, -1)
 
 
-def _seg_block_mean(seg: np.ndarray, d: int, fill: float, make=None) -> np.ndarray:
-    """``block_mean(make(box) if make else seg, d)`` over the whole grid, computed only on the blocks
-    that meet ``seg`` (the others are ``fill``): a segment's coarse maps without full-frame passes.
+def _seg_means(seg: np.ndarray, d: int, make) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+    """Share of each ``d`` x ``d`` block in ``seg`` (0 elsewhere) and the means over the block's ``seg``
+    pixels of the maps ``make(box)`` returns (NaN where none), computed only on the blocks that meet
+    ``seg`` (one count pass for all maps): a segment's coarse maps without full-frame passes.
 
-    ``make(box)`` builds the (cropped) image from a pair of slices of the working grid; the box is
+    ``make(box)`` builds the (cropped) maps from a pair of slices of the working grid; the box is
     aligned to the ``d`` blocks, so every computed block holds the same pixels as on the full grid.
     """
-    from em3d_core.continuity import block_mean
-
-    h, w = seg.shape
-    hs, ws = h // d, w // d
-    out = np.full((hs, ws), fill)
-    rows = np.flatnonzero(seg.any(axis=1)[:hs * d])
-    cols = np.flatnonzero(seg.any(axis=0)[:ws * d])
-    if rows.size == 0 or cols.size == 0:
-        return out
-    r0, r1 = rows[0] // d, rows[-1] // d + 1
-    c0, c1 = cols[0] // d, cols[-1] // d + 1
-    box = (slice(r0 * d, r1 * d), slice(c0 * d, c1 * d))
-    out[r0:r1, c0:c1] = block_mean(make(box), d) if make is not None else block_share(seg[box], d)
-    return out
-
-
-def _seg_means(seg: np.ndarray, d: int, make) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
-    """Share of each ``d`` x ``d`` block in ``seg`` and the means over the block's ``seg`` pixels of the
-    maps ``make(box)`` returns (NaN where none): ``_seg_block_mean(seg, d, 0.0)`` and
-    ``_seg_block_mean(seg, d, nan, lambda bx: where(seg[bx], m[bx], nan))`` for each map ``m``
-    (the same sums), with one count pass and only on the blocks that meet ``seg``.
-    """
-    from em3d_core.continuity import _block_sum
-
     h, w = seg.shape
     hs, ws = h // d, w // d
     rows = np.flatnonzero(seg.any(axis=1)[:hs * d])
@@ -261,13 +239,12 @@ def _seg_means(seg: np.ndarray, d: int, make) -> tuple[np.ndarray, tuple[np.ndar
     c0, c1 = cols[0] // d, cols[-1] // d + 1
     box = (slice(r0 * d, r1 * d), slice(c0 * d, c1 * d))
     sb = seg[box]
-    cnt = _block_sum(sb.view(np.uint8), d)
+    cnt = block_count(sb, d)
     share[r0:r1, c0:c1] = cnt / (d * d)
     means = []
     for m in make(box):
         out = np.full((hs, ws), np.nan)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            out[r0:r1, c0:c1] = np.where(cnt > 0, _block_sum(np.where(sb, m, 0.0), d) / np.maximum(cnt, 1), np.nan)
+        out[r0:r1, c0:c1] = block_mean_over(m, sb, cnt, d)
         means.append(out)
     return share, tuple(means)
 
@@ -489,17 +466,25 @@ def _bilinear_grid(a: np.ndarray, rv: np.ndarray, ru: np.ndarray, *, dtype=np.fl
     return _lerp_axis(cols, rv - lo, 0)
 
 
+def _bbox(mask: np.ndarray) -> tuple[slice, slice] | None:
+    """The (rows, cols) slices of the bounding box of ``mask``'s true pixels; None where it has none."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
+
+
 def _fill_box(out: np.ndarray, seg: np.ndarray, cells: np.ndarray, rv: np.ndarray, ru: np.ndarray) -> None:
     """``out[seg] = cells`` bilinearly at (rv, ru) (the working grid's cell coordinates), in place.
 
     Only the bounding box of ``seg`` is interpolated.
     """
-    rows = np.flatnonzero(seg.any(axis=1))
-    if rows.size == 0:
+    box = _bbox(seg)
+    if box is None:
         return
-    cols = np.flatnonzero(seg.any(axis=0))
-    c0, c1 = cols[0], cols[-1] + 1
-    for r0, r1 in _strips(rows[0], rows[-1] + 1):
+    c0, c1 = box[1].start, box[1].stop
+    for r0, r1 in _strips(box[0].start, box[0].stop):
         np.copyto(out[r0:r1, c0:c1], _bilinear_grid(cells, rv[r0:r1], ru[c0:c1]), where=seg[r0:r1, c0:c1])
 
 
@@ -520,10 +505,11 @@ def _stokes_noise(seg: np.ndarray, dolp: np.ndarray, angle: np.ndarray, cfg: Rec
     ``angle``: the AoLP or the azimuth (the same ``cos 2a``, ``sin 2a`` up to sign)."""
     from em3d_core.surface_index import stokes_noise_sigma
 
-    rows, cols = np.flatnonzero(seg.any(axis=1)), np.flatnonzero(seg.any(axis=0))
-    rc0, cc0 = (rows[0] + rows[-1]) // 2, (cols[0] + cols[-1]) // 2
-    box = (slice(max(rows[0], rc0 - 256), min(rows[-1] + 1, rc0 + 256)),
-           slice(max(cols[0], cc0 - 256), min(cols[-1] + 1, cc0 + 256)))
+    def central(sl: slice) -> slice:
+        c = (sl.start + sl.stop - 1) // 2
+        return slice(max(sl.start, c - 256), min(sl.stop, c + 256))
+
+    box = tuple(central(sl) for sl in _bbox(seg))
     return stokes_noise_sigma(dolp[box] * np.cos(2 * angle[box]), dolp[box] * np.sin(2 * angle[box]), seg[box],
                               smooth_px=cfg.stokes_sigma_px if b > 1 else 0.0, block=block)
 
@@ -538,10 +524,9 @@ def _debiased_dolp(dolp: np.ndarray, aolp: np.ndarray, labels: np.ndarray, segme
     out = np.array(dolp, dtype=np.float32, copy=True)
     for k in segments:
         seg = labels == k
-        rows, cols = np.flatnonzero(seg.any(axis=1)), np.flatnonzero(seg.any(axis=0))
-        if rows.size == 0:
+        box = _bbox(seg)
+        if box is None:
             continue
-        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
         sigma = _stokes_noise(seg, dolp, aolp, cfg, b)
         sb = seg[box]
         out[box][sb] = debias_dolp(dolp[box], sigma, mask=sb, size=3)[sb]
@@ -722,7 +707,6 @@ def _watershed_edges(dolp: np.ndarray, s0: np.ndarray, signal: np.ndarray) -> np
     its 2 x 2 blocks where the grid exceeds ``WATERSHED_BLOCK_PX`` (a full frame)."""
     if signal.size <= WATERSHED_BLOCK_PX:
         return _edge_strength(dolp, s0, signal)
-    from em3d_core.continuity import block_mean
     return _edge_strength(block_mean(dolp, 2), block_mean(s0, 2), block_share(signal, 2) > 0.5, sigma_px=1.0)
 
 
@@ -824,7 +808,6 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     elif markers is not None and markers.max() > 1:
         edges = pol.edges if pol.edges is not None else _watershed_edges(dolp, s0, signal)
         if signal.size > WATERSHED_BLOCK_PX:   # a full frame: the watershed on 2x2 blocks, labels repeated back
-            from em3d_core.continuity import block_mean
             if not cont.continuous:
                 edges = edges + block_mean(upsample_nearest(cont.discontinuity, factor, shape), 2)
             mk = markers[::2, ::2]
@@ -1082,7 +1065,6 @@ def _disambiguate_improved(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarra
     of (dolp, aolp) if already computed; ``phi``: the (h, w) array ``relax`` writes (else a new one);
     ``members``: the segments with a completed depth, if already known (the others get no family).
     """
-    from em3d_core.continuity import block_mean
     from em3d_core.sfp import azimuth_candidates
 
     c = 4
@@ -1178,7 +1160,6 @@ def _joint_solver(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: n
     only its own pixels and entry). ``pol_vec``: :func:`_dolp_vector` of (dolp, aolp) if already
     computed.
     """
-    from em3d_core.continuity import block_mean
     from em3d_core.polarization_depth import (coherent_regions, dolp_noise_floor, dolp_reliability, reference_field,
                                               solve_signed_depth)
 
@@ -1202,7 +1183,7 @@ def _joint_solver(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: n
         if zc.size < cfg.min_joint_windows:
             return None
         def grid(d: int):
-            seg_s = _seg_block_mean(seg, d, 0.0) > 0.99
+            seg_s = _seg_means(seg, d, lambda bx: ())[0] > 0.99
             # polarization of every pixel (the occluding-contour condition looks across the segment's edge)
             dolp_s, aolp_s, (xs, ys, _, f_s) = polarization(d)
             seg_s &= np.isfinite(dolp_s) & np.isfinite(aolp_s)
@@ -1258,8 +1239,7 @@ def _joint_solver(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, phi: n
         rx, ry = rx * seg_s, ry * seg_s
         # fill beyond the solved cells (nearest), then bilinear to the working grid
         _, (iy, ix) = ndimage.distance_transform_edt(~seg_s, return_indices=True)
-        rows, cols = np.flatnonzero(seg.any(axis=1)), np.flatnonzero(seg.any(axis=0))
-        box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+        box = _bbox(seg)
         # (float32: only the sign of the dot product below is used), strip by strip
         rx, ry = rx[iy, ix], ry[iy, ix]
         ru_b = (np.arange(w)[box[1]] - (d - 1) / 2) / d
@@ -1395,7 +1375,6 @@ def _relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray,
     wts = np.ones(target.size)
     energy = None
     if s0 is not None:          # the texture's spectral energy scales with the squared shading
-        from em3d_core.continuity import block_mean
         energy = np.square(np.nan_to_num(block_mean(np.asarray(s0, np.float32), d), nan=0.0))
         energy = energy[:seg_s.shape[0], :seg_s.shape[1]]
     avg = window_average_matrix(rv, ru, seg_s.shape, window_px=cue.window_px, spacing_px=b * d,
@@ -1529,24 +1508,19 @@ def integrate_paper(normals: np.ndarray, completed: np.ndarray, labels: np.ndarr
 def _integrate_improved(normals, completed, labels, solvable, camera: Camera, b: int,
                         cfg: Reconstruction, lam: np.ndarray) -> np.ndarray:
     """Weighted least squares of log-depth gradients with the completed depth as prior."""
-    from em3d_core.continuity import block_mean
-
     d = max(1, int(cfg.integration_downsample), int(np.ceil(np.sqrt(solvable.sum() / INTEGRATION_MAX_CELLS))))
     h, w = labels.shape
     hs, ws = h // d, w // d
     if d > 1:
-        from em3d_core.continuity import _block_sum
-
-        # block means over the solvable pixels (block_mean's sums, with one count for all maps)
+        # block means over the solvable pixels (one count for all maps)
         crop = (slice(0, hs * d), slice(0, ws * d))
         sol = solvable[crop]
-        cnt = _block_sum(sol.view(np.uint8), d)
+        cnt = block_count(sol, d)
         lab_s = labels[d // 2::d, d // 2::d][:hs, :ws]
         ok_s = cnt / (d * d) > 0.99
 
         def mean_on_solvable(a: np.ndarray) -> np.ndarray:
-            with np.errstate(invalid="ignore", divide="ignore"):
-                return np.where(cnt > 0, _block_sum(np.where(sol, a, 0.0), d) / np.maximum(cnt, 1), np.nan)
+            return block_mean_over(a, sol, cnt, d)
 
         def log_prior() -> np.ndarray:
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -1555,7 +1529,7 @@ def _integrate_improved(normals, completed, labels, solvable, camera: Camera, b:
         def purity() -> np.ndarray:
             """Block labels must be pure: 99 % of the block carries the label of its centre pixel."""
             same = labels[crop].reshape(hs, d, ws, d) == lab_s[:, None, :, None]
-            return _block_sum(same.reshape(hs * d, ws * d).view(np.uint8), d) / (d * d) >= 0.99
+            return block_share(same.reshape(hs * d, ws * d), d) >= 0.99
 
         # the five full-grid reductions are independent: side by side
         *comps, prior_s, pure = _map_parallel(lambda job: job(), [
