@@ -73,13 +73,13 @@ from typing import Any, Callable
 import numpy as np
 from scipy import ndimage
 
+from benchmark.study_ns_sphere import FULL_H, FULL_W, centred_roi
 from em3d_core.camera import Camera
 from em3d_core.errors import InputError
 
 __all__ = ["BoundSetup", "SphereCase", "BoundRow", "sphere_roi", "bound_camera", "trace_sphere",
            "sphere_case", "relief_jacobian", "index_bound", "bound_table", "format_table", "main"]
 
-FULL_W, FULL_H = 2448, 2048
 #: finite-difference step of J = d relief / d n (index units, central differences)
 DN = 0.01
 
@@ -119,10 +119,7 @@ class BoundSetup:
 def sphere_roi(size_px: int | None) -> tuple[int, int, int, int]:
     """Sensor window (x, y, w, h): the centred ``size_px`` square (even origin, as
     :class:`benchmark.study_ns_sphere.SphereSetup` places it), or the full sensor for None."""
-    if size_px is None:
-        return (0, 0, FULL_W, FULL_H)
-    s = int(size_px)
-    return ((FULL_W - s) // 2 // 2 * 2, (FULL_H - s) // 2 // 2 * 2, s, s)
+    return (0, 0, FULL_W, FULL_H) if size_px is None else centred_roi(size_px)
 
 
 def bound_camera(size_px: int | None) -> Camera:

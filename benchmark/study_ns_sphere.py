@@ -85,8 +85,14 @@ class SphereSetup:
     @property
     def roi(self) -> tuple[int, int, int, int]:
         """Sensor window (x, y, w, h): the central ``size_px`` square (even origin)."""
-        s = min(self.size_px, FULL_H)
-        return ((FULL_W - s) // 2 // 2 * 2, (FULL_H - s) // 2 // 2 * 2, s, s)
+        return centred_roi(self.size_px)
+
+
+def centred_roi(size_px: int) -> tuple[int, int, int, int]:
+    """Sensor window (x, y, w, h): the central ``size_px`` square of the sensor (at most its height;
+    even origin, so that the polarizer mosaic keeps its phase)."""
+    s = min(int(size_px), FULL_H)
+    return ((FULL_W - s) // 2 // 2 * 2, (FULL_H - s) // 2 // 2 * 2, s, s)
 
 
 def scene_dict(setup: SphereSetup, n_true: float) -> dict[str, Any]:
