@@ -33,7 +33,7 @@ def upsample_nearest(small: np.ndarray, factor: int, shape: tuple[int, int]) -> 
     return big
 
 
-def _relabel_by_size(lab: np.ndarray, min_px: int) -> np.ndarray:
+def relabel_by_size(lab: np.ndarray, min_px: int) -> np.ndarray:
     counts = np.bincount(lab.ravel())
     keep = np.flatnonzero(counts >= min_px)
     keep = keep[keep > 0]
@@ -52,7 +52,7 @@ def segments_from_mask(mask: np.ndarray, *, min_px: int = 1) -> np.ndarray:
         lab = np.where(m > 0, lab, 0).astype(np.int32)
     else:
         lab, _ = ndimage.label(m > 0, structure=np.ones((3, 3), bool))
-    return _relabel_by_size(lab, min_px)
+    return relabel_by_size(lab, min_px)
 
 
 def segment(signal: np.ndarray, barrier: np.ndarray, *, min_px: int = 400, regrow_px: int = 12) -> np.ndarray:
@@ -72,7 +72,7 @@ def segment(signal: np.ndarray, barrier: np.ndarray, *, min_px: int = 400, regro
     sig = np.asarray(signal, bool)
     core = sig & ~np.asarray(barrier, bool)
     lab, _ = ndimage.label(core)
-    lab = _relabel_by_size(lab, min_px)
+    lab = relabel_by_size(lab, min_px)
     if not lab.any():
         return lab
     dist, (iy, ix) = ndimage.distance_transform_edt(lab == 0, return_indices=True)
@@ -110,7 +110,7 @@ def depth_clusters(depth: np.ndarray, *, rel: float = 0.06) -> np.ndarray:
     graph = coo_matrix((np.ones(r.size), (r, c)), shape=(gv * gu, gv * gu))
     _, comp = connected_components(graph, directed=False)
     lab = np.where(ok.ravel(), comp + 1, 0).reshape(gv, gu)
-    return _relabel_by_size(lab, 1)
+    return relabel_by_size(lab, 1)
 
 
 def watershed_segments(markers: np.ndarray, edges: np.ndarray, signal: np.ndarray, *,
@@ -127,4 +127,4 @@ def watershed_segments(markers: np.ndarray, edges: np.ndarray, signal: np.ndarra
 
     lab = watershed(np.asarray(edges, dtype=np.float64), markers=np.asarray(markers, np.int32),
                     mask=np.asarray(signal, bool))
-    return _relabel_by_size(lab.astype(np.int32), min_px)
+    return relabel_by_size(lab.astype(np.int32), min_px)

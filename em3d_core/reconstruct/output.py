@@ -1,0 +1,51 @@
+"""Writing a reconstruction: depth and normals EXR, ``result.json``, the point cloud and the stage figures."""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from em3d_core.reconstruct.grid import grid_rays
+from em3d_core.reconstruct.result import ReconstructionResult
+
+__all__ = ["OUTPUT_FILES", "save_result"]
+
+
+OUTPUT_FILES = ("depth.exr", "normals.exr", "result.json", "pointcloud.ply", "figures")
+
+
+def save_result(result: ReconstructionResult, out_dir, *, force: bool = False, figures: bool = True,
+                extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Write ``depth.exr`` (Z, confidence, segment), ``normals.exr``, ``result.json``,
+    ``pointcloud.ply`` and the stage figures (``figures/``) into ``out_dir``.
+
+    Refuses to overwrite existing outputs unless ``force``. Returns the ``result.json`` content.
+    """
+    import json
+
+    from em3d_core.io import prepare_out_dir, write_exr, write_json
+    from em3d_core.pointcloud import depth_to_points, write_ply
+
+    out = prepare_out_dir(out_dir, list(OUTPUT_FILES), force=force)
+    summary = result.summary()
+    if extra:
+        summary.update(extra)
+    attrs = {"em3d_settings": json.dumps(summary["settings"], sort_keys=True), "em3d_method": result.method,
+             "em3d_binning": str(result.binning)}
+    write_exr(out / "depth.exr", {"Z": result.depth, "confidence": result.confidence,
+                                  "segment": result.labels.astype(np.float32)}, attributes=attrs)
+    n = result.normals
+    write_exr(out / "normals.exr", {"N.X": n[..., 0], "N.Y": n[..., 1], "N.Z": n[..., 2]}, attributes=attrs)
+    if result.camera is None:
+        raise ValueError("result.camera is needed to place the points (set by reconstruct)")
+    x, y, _ = grid_rays(result.camera, result.depth.shape, result.binning)
+    pts, ok = depth_to_points(result.depth, x, y)
+    nrm = np.nan_to_num(n[ok], nan=0.0)
+    write_ply(out / "pointcloud.ply", pts, normals=nrm,
+              comment=f"em3d reconstruct, method {result.method}, camera frame (OpenCV), metres")
+    if figures:
+        from em3d_core.recon_figures import save_stage_figures
+        summary["figures"] = [str(p.relative_to(out)) for p in save_stage_figures(result, out / "figures")]
+    write_json(out / "result.json", summary)
+    return summary
+

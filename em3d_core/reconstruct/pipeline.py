@@ -1,0 +1,197 @@
+"""The multi-stage fusion (paper, Fig. 2 and Supplementary Section 5, Fig. S12): one raw frame and its
+camera file in, absolute depth, normals and per-object surface index out.
+
+The stages, in order (names as in :attr:`ReconstructionResult.timings_s`), each a module of this
+package with one entry that takes arrays and small dataclasses and returns a dataclass:
+
+1. ``polarimetry``    :func:`~.polarimetry.polarization_branch` -- Stokes, DoLP, AoLP, signal, raw
+   zenith, and the cue-independent part of stage 3 (DoLP continuity test, watershed edge map).
+2. ``depth_cue``      :func:`~.cue.cue_branch` -- the cepstrum depth cue (and, optionally, the pooled cue).
+3. ``continuity``     :func:`~.segmentation.segment_frame` -- GDOLP/DCD verdict, segments; improved:
+   :func:`~.cue.rescue_sparse_segments` in texture-starved segments.
+4. ``completion``     :func:`~.completion.complete_segments` -- each segment's completed depth.
+5. ``disambiguation`` :func:`~.azimuth.paper_azimuth` (Eq. S21) or :func:`~.azimuth.improved_azimuth`.
+6. ``surface_index``  :func:`~.surface_index.surface_indices` -- n_s per segment and the normals.
+7. ``integration``    :func:`~.integration.integrate_paper` (Frankot-Chellappa + Eq. S23) or
+   :func:`~.integration.integrate_improved` (+ :func:`~.integration.relevel`).
+8. ``material``       :func:`~.material.segment_results`.
+
+One pipeline with a per-stage strategy, not two pipelines: both methods run the same eight stages of
+Fig. S12 in the same order on the same intermediate results, so one driver that reads top to bottom
+shows both. Where the methods do different things the driver calls different stage functions (stages
+5 and 7); where they differ in options of one algorithm (the superpixel polarimetry, the cue's outlier
+rejection, the relief fit against Eq. S22) the stage function takes ``improved``.
+
+Output grid ("working grid"): full resolution for "paper", the superpixel grid (H/2 x W/2) for
+"improved"; :attr:`ReconstructionResult.binning` says which (:mod:`~.grid`).
+
+Threads (``python -m benchmark.speed.reconstruct``): the schedule is here. The depth cue (stage 2, which
+reads only the raw frame) runs beside the polarimetry and the cue-independent part of stage 3; the
+polarimetry's thread then takes the cue's remaining window batches (:class:`em3d_core.runtime.
+SharedWork`). The times of stages 1-3 therefore overlap (their sum exceeds the elapsed time; ``total``
+is the elapsed time). Within a stage, independent work (segments, window batches, the joint solve's
+two families, separate filters, row strips) fans out with :func:`em3d_core.runtime.map_parallel`, with
+the results of the serial loop; stages pass results, never a shared array that threads write.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from em3d_core.camera import Camera
+from em3d_core.errors import InputError
+from em3d_core.reconstruct.azimuth import improved_azimuth, paper_azimuth
+from em3d_core.reconstruct.completion import complete_segments
+from em3d_core.reconstruct.cue import cue_branch, rescue_sparse_segments
+from em3d_core.reconstruct.grid import cell_coords, cell_fractions, nearest_cells
+from em3d_core.reconstruct.inputs import check_frame
+from em3d_core.reconstruct.integration import integrate_improved, integrate_paper, relevel
+from em3d_core.reconstruct.material import segment_results
+from em3d_core.reconstruct.polarimetry import PolarBranch, polarization_branch
+from em3d_core.reconstruct.result import STAGES, ReconstructionResult
+from em3d_core.reconstruct.segmentation import segment_frame
+from em3d_core.reconstruct.surface_index import surface_indices
+from em3d_core.runtime import SharedWork, map_parallel
+
+__all__ = ["reconstruct"]
+
+
+class _StageClock:
+    """Stage times (s) for :attr:`ReconstructionResult.timings_s`, and the optional progress bar."""
+
+    def __init__(self, progress: bool) -> None:
+        self.timings: dict[str, float] = {}
+        self.start = self._last = time.perf_counter()
+        self._bar = None
+        if progress:
+            from tqdm import tqdm
+            self._bar = tqdm(total=len(STAGES), desc="reconstruct", unit="stage")
+
+    def lap(self, name: str, seconds: float | None = None) -> None:
+        """Close stage ``name``: the time since the previous lap, or ``seconds`` (a stage that ran beside
+        another; the next lap then counts from now)."""
+        now = time.perf_counter()
+        self.timings[name] = now - self._last if seconds is None else seconds
+        self._last = now
+        if self._bar is not None:
+            self._bar.set_postfix_str(name)
+            self._bar.update(1)
+
+    def since_lap(self) -> float:
+        return time.perf_counter() - self._last
+
+    def close(self) -> dict[str, float]:
+        self.timings["total"] = time.perf_counter() - self.start
+        if self._bar is not None:
+            self._bar.close()
+        return self.timings
+
+
+def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = None,
+                method: str | None = None, progress: bool = False) -> ReconstructionResult:
+    """Reconstruct absolute depth, normals and surface indices from one raw frame.
+
+    Parameters
+    ----------
+    raw : (H, W) array_like
+        The mosaicked frame (ADC counts) of ``camera``'s window.
+    camera : Camera
+        Sensor, optics, calibration and :class:`~em3d_core.camera.Reconstruction` settings.
+    mask : (H, W) array_like, optional
+        User segmentation at frame (or working-grid) resolution: non-zero = object; several distinct
+        values or connected components = several objects.
+    method : {"paper", "improved"}, optional
+        Default ``camera.reconstruction.method``.
+    progress : bool
+        Show a progress bar over the stages (on a terminal).
+
+    Returns
+    -------
+    ReconstructionResult
+
+    Raises
+    ------
+    InputError
+        A frame that does not fit the camera, a black or saturated frame, a camera without calibration.
+    """
+    cfg = camera.reconstruction
+    method = method or cfg.method
+    if method not in ("paper", "improved"):
+        raise InputError(f"must be 'paper' or 'improved', got {method!r}", field="--method")
+    raw = np.asarray(raw)
+    check_frame(raw, camera)
+    clock = _StageClock(progress)
+    improved = method == "improved"
+
+    # 1, 2 -------------------------------------------------- polarimetry beside the depth cue
+    cue_work: list[SharedWork] = []
+
+    def polarimetry_then_cue() -> PolarBranch:
+        out = polarization_branch(raw, camera, method, cfg, edges=improved and mask is None, pol_vec=improved)
+        for work in list(cue_work):        # the cue's remaining window batches
+            work.run()
+        return out
+
+    pol, (cue, cue_level, t_cue) = map_parallel(lambda branch: branch(), [
+        polarimetry_then_cue,
+        lambda: cue_branch(raw, camera, pooled=improved and cfg.cue_level_pooled, share=cue_work.append)])
+    b, shape = pol.binning, pol.dolp.shape
+    rv, ru = cell_coords(cue, shape, b)
+    clock.lap("polarimetry", pol.polarimetry_s)
+    clock.lap("depth_cue", t_cue)
+
+    # 3 ------------------------------------------------------ continuity, segmentation
+    seg = segment_frame(pol.signal, pol.dolp, pol.s0, pol.continuity, pol.factor, cue, camera, b, cfg,
+                        improved=improved, mask=mask, edges=pol.edges)
+    if improved and cfg.cue_rescue_floor > 0:
+        cue = rescue_sparse_segments(cue, seg.regions, cfg)
+    clock.lap("continuity", clock.since_lap() + pol.continuity_s)
+
+    # 4 ------------------------------------------------------ completion per segment
+    completion = complete_segments(seg, cue, rv, ru, b, cfg, improved=improved)
+    clock.lap("completion")
+
+    # 5 ------------------------------------------------------ azimuth
+    if improved:
+        azimuth = improved_azimuth(pol.aolp, pol.dolp, seg.labels, completion.depth, cue, camera, b, cfg,
+                                   pol_vec=pol.pol_vec)
+    else:
+        azimuth = paper_azimuth(pol.aolp, completion.depth, seg.labels, pol.x, pol.y, pol.rays)
+    clock.lap("disambiguation")
+
+    # 6 ------------------------------------------------------ surface index, normals
+    index = surface_indices(azimuth, seg.labels, pol.dolp, pol.aolp, pol.theta_raw, cue, camera, b, cfg,
+                            improved=improved, s0=pol.s0, rv=rv, ru=ru, rays=pol.rays)
+    clock.lap("surface_index")
+
+    # 7 ------------------------------------------------------ integration, absolute depth
+    depth = np.full(shape, np.nan)
+    solvable = np.isfinite(index.theta) & np.isfinite(index.phi) & np.isfinite(completion.depth)
+    if improved and solvable.any():
+        lam = np.broadcast_to(float(cfg.prior_weight), shape)      # (read at the solve grid's cells only)
+        depth = integrate_improved(index.normals, completion.depth, seg.labels, solvable, camera, b, cfg, lam)
+        if cue_level is not None:
+            depth = relevel(depth, seg.labels, cue_level, b, cfg)
+    elif solvable.any():
+        depth = integrate_paper(index.normals, completion.depth, seg.labels, solvable, camera, b)
+    clock.lap("integration")
+
+    # 8 ------------------------------------------------------ material identification
+    segments = segment_results(seg.labels, depth, index, completion.windows, cfg)
+    clock.lap("material")
+    timings = clock.close()
+
+    signal_cells = cell_fractions(pol.signal, cue, b, 0.5) > 0.5
+    coverage = float(np.mean(cue.valid[signal_cells])) if signal_cells.any() else 0.0
+    maps = {"dolp": pol.dolp, "aolp": pol.aolp, "theta_raw": np.where(pol.signal, pol.theta_raw, np.nan),
+            "phi_raw": np.where(seg.labels > 0, pol.aolp + np.pi / 2, np.nan),    # the blind choice of Fig. S12c
+            "raw_depth": cue.depth_m, "raw_confidence": cue.confidence, "gdolp": pol.continuity.gdolp,
+            "completed_depth": completion.depth, "theta": index.theta, "phi": index.phi,
+            "theta_depth": azimuth.theta_depth, "phi_depth": azimuth.phi_depth, "s0": pol.s0}
+    return ReconstructionResult(
+        depth=depth, confidence=nearest_cells(cue.confidence, rv, ru), normals=index.normals, labels=seg.labels,
+        segments=segments, dcd=pol.continuity.dcd, continuous=pol.continuity.continuous, coverage=coverage,
+        timings_s=timings, maps=maps, method=method, binning=b,
+        settings=dataclasses.asdict(dataclasses.replace(cfg, method=method)), cue=cue, camera=camera)

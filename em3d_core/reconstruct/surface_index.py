@@ -1,0 +1,288 @@
+"""Stage 6, the surface index n_s per segment, and the normals it gives.
+
+"paper": Eq. S22 with the authors' 0.1/0.01/0.001 steps. "improved": the relief test
+(:func:`relief_index`) -- the polarization normals are integrated for trial indices and compared with
+the raw cue depths (values, not their noisy local slopes); without the joint solve, four azimuth
+hypotheses (as chosen, flipped, specular +-90 deg) are tried and replace the stage-5 choice only when
+clearly better. The comparison is at the cue's scale (:func:`em3d_core.surface_index.fit_relief_index`:
+squared-Hann window averages of the relief weighted by the texture energy ~S0^2, noise-debiased DoLP, the
+PSF-blurred limb band left out, outlier windows dropped) and gives the index's uncertainty
+``n_s_sigma``. An index the misfit does not pin (on the search bounds, too many outlier windows, apex
+and limb windows inconsistent, or, with ``ns_max_sigma`` > 0, a sigma above it, or with ``ns_min_chi2``
+> 0 a chi-square rise below it 0.05 away) is reported undetermined (the assumed 1.5, ``n_s_resolved``
+false, material unknown) and 1.5 is used for shading. Segments too small for the relief fit fall back
+to Eq. S22, weighted.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from em3d_core.camera import Camera, Reconstruction
+from em3d_core.continuity import block_mean
+from em3d_core.depth_cue import DepthCue
+from em3d_core.disambiguation import wrap_angle
+from em3d_core.reconstruct.azimuth import RELIEF_DECISIVE, Azimuth
+from em3d_core.reconstruct.grid import (bbox, cos_sin32, grid_rays, inside_cells, nearest_cells, normals_about_rays,
+                                        segment_block_means, solve_grid, zenith_into)
+from em3d_core.reconstruct.integration import grazing_weights
+from em3d_core.runtime import map_parallel
+from em3d_core.sfp import zenith_from_dolp_diffuse
+from em3d_core.surface_index import (debias_dolp, fit_relief_index, fit_surface_index, index_sensitivity,
+                                     polarization_relief, relief_misfit, stokes_noise_sigma, window_average_matrix,
+                                     window_correlation)
+
+__all__ = ["HYPOTHESES", "RELIEF_MAX_CELLS", "ReliefFit", "SurfaceIndex", "debiased_dolp", "relief_index",
+           "stokes_noise", "surface_indices"]
+
+
+@dataclass(frozen=True)
+class ReliefFit:
+    """The relief test of one segment (:func:`relief_index`).
+
+    n_s : the fitted index (NaN: too few cue windows); shift (rad) and family : the azimuth hypothesis
+    kept (the shift to add to the stage-5 azimuth); margin : best misfit / second best (< 1);
+    determined : whether the cue determines n_s (1-sigma uncertainty at most
+    ``Reconstruction.ns_max_sigma``, off the search bounds, and, with ``ns_min_chi2`` > 0, a chi-square
+    rise ``(0.05 / sigma)^2`` of at least that); sigma : that 1-sigma uncertainty.
+    """
+
+    n_s: float
+    shift: float
+    family: str
+    margin: float
+    determined: bool
+    sigma: float
+
+
+#: the relief fit's solve grid holds at most ~this many cells per segment
+RELIEF_MAX_CELLS = 10000.0
+
+
+#: azimuth hypotheses of the relief test: (shift of the relaxed diffuse azimuth field, family)
+HYPOTHESES = ((0.0, "diffuse"), (np.pi, "diffuse"), (np.pi / 2, "specular"), (-np.pi / 2, "specular"))
+
+
+def relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray, cue: DepthCue,
+                  camera: Camera, b: int, cfg: Reconstruction, *, hypotheses=HYPOTHESES,
+                  s0: np.ndarray | None = None) -> ReliefFit:
+    """n_s of segment k by matching the integrated polarization relief to the raw cue depth.
+
+    The relaxed azimuth field is consistent but its global sense (and the polarization family) can
+    still be wrong where the coarse depth's slopes are noise; four hypotheses (diffuse, flipped,
+    specular +- pi/2) are tried, each on a short n_s scan, and the one whose relief matches the cue
+    depth best is kept -- a decision that uses the depth values of the whole segment rather than
+    their local derivatives. The index is then fitted by :func:`em3d_core.surface_index.fit_relief_index`
+    at the cue's own scale: noise-debiased DoLP, the limb band the PSF blurs (half the lobe
+    separation) left out of the integration, the relief averaged over each cue window as the
+    cepstrum weighs it (the squared Hann window times, with ``s0`` -- the working grid's S0 -- the
+    texture energy, ~S0^2: a window across a shading gradient reads the depth of its brighter part,
+    :func:`em3d_core.surface_index.window_average_matrix`), outlier windows dropped.
+
+    Returns
+    -------
+    ReliefFit (n_s NaN when the segment has too few cue windows or solve cells).
+    """
+    nan = ReliefFit(float("nan"), 0.0, "diffuse", float("nan"), False, float("inf"))
+    seg = (labels == k) & np.isfinite(phi) & np.isfinite(dolp)
+    inside = inside_cells(seg, cue, b)
+    good = inside & cue.valid
+    if good.sum() < 6:
+        return nan
+    d = max(int(cfg.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / RELIEF_MAX_CELLS))))
+    # normalized Stokes (q, u) averaged before the magnitude, then debiased for noise (the magnitude of
+    # noisy components is biased up: a frontal apex would look 20-30 deg steep)
+    def stokes_and_direction(bx):
+        # float32(2 phi) is 2 float32(phi) exactly: the doubling in float32, on the one conversion
+        p32 = np.asarray(phi[bx], dtype=np.float32)
+        c2, s2 = cos_sin32(p32 * np.float32(2))
+        d32 = np.asarray(dolp[bx], dtype=np.float32)
+        return (d32 * c2, d32 * s2) + cos_sin32(p32)
+
+    # the block means and the noise level are independent: side by side (the largest segment's fit
+    # ends the stage, when the other segments' threads have finished)
+    (seg_s, (qs, us, cx, cy)), noise = map_parallel(lambda job: job(), [
+        lambda: segment_block_means(seg, d, stokes_and_direction), lambda: stokes_noise(seg, dolp, phi, cfg, b, block=d)])
+    seg_s = seg_s > 0.99
+    dolp_s = debias_dolp(np.hypot(qs, us), noise, mask=seg_s, size=3)
+    phi_s = np.arctan2(cy, cx)
+    seg_s &= np.isfinite(dolp_s) & np.isfinite(phi_s)
+    # the limb band within half the lobe separation is blurred with the background (DoLP far too low)
+    sep = camera.calibration.lobe_separation_px if camera.calibration is not None else 0.0
+    core = ndimage.binary_erosion(seg_s, iterations=max(1, int(round(0.5 * sep / (b * d)))))
+    if core.sum() >= 16:
+        seg_s = core
+    if seg_s.sum() < 16:
+        return nan
+    xs, ys, rays_s, f_s = solve_grid(labels.shape, b, d, camera)
+    off = (b * d - 1) / 2
+    gi, gj = np.nonzero(good)
+    rv = (cue.centres_v[gi] - off) / (b * d)
+    ru = (cue.centres_u[gj] - off) / (b * d)
+    target = np.log(cue.depth_m[gi, gj])
+    wts = np.ones(target.size)
+    energy = None
+    if s0 is not None:          # the texture's spectral energy scales with the squared shading
+        energy = np.square(np.nan_to_num(block_mean(np.asarray(s0, np.float32), d), nan=0.0))
+        energy = energy[:seg_s.shape[0], :seg_s.shape[1]]
+    avg = window_average_matrix(rv, ru, seg_s.shape, window_px=cue.window_px, spacing_px=b * d,
+                                cell_weights=energy)
+    dolp_c = np.clip(np.nan_to_num(dolp_s), 0, 1)
+    # grazing pixels (limbs) carry huge, unreliable slopes: weights from the zenith at the initial index
+    make_relief = polarization_relief(
+        dolp_c, np.nan_to_num(phi_s), seg_s, xs, ys, rays_s, f_s, avg,
+        weights=grazing_weights(np.cos(zenith_from_dolp_diffuse(dolp_c, cfg.initial_ns))))
+
+    scan = np.linspace(cfg.ns_min, cfg.ns_max, 5)
+    results = []
+    for shift, fam in hypotheses:
+        relief = make_relief(shift)
+        vals = [relief_misfit(relief(n), target, wts) for n in scan]
+        results.append((np.nanmin(vals) if np.any(np.isfinite(vals)) else np.inf, shift, fam, relief))
+    # the depth-referenced choice (hypothesis 0) stands unless another fits clearly better: where the
+    # cue's relief is within its noise all four fit alike and the test must not flip a good choice
+    default = results[0]
+    ranked = sorted(results, key=lambda r: r[0])
+    best = ranked[0] if ranked[0][0] < RELIEF_DECISIVE * default[0] else default
+    others = [r for r in results if r is not best]
+    second = min(others, key=lambda r: r[0]) if others else None
+    margin = (float(best[0] / second[0]) if second is not None and second[0] > 0 and np.isfinite(second[0])
+              else float("nan"))
+    fit = fit_relief_index(best[3], target, ns_min=cfg.ns_min, ns_max=cfg.ns_max, weights=wts,
+                           correlation=window_correlation(cue.window_px, cue.stride_px),
+                           sigma_max=cfg.ns_max_sigma if cfg.ns_max_sigma > 0 else float("inf"))
+    determined = fit.determined and (cfg.ns_min_chi2 <= 0 or (0.05 / fit.sigma) ** 2 >= cfg.ns_min_chi2)
+    return ReliefFit(fit.n_s, best[1], best[2], margin, determined, fit.sigma)
+
+
+def stokes_noise(seg: np.ndarray, dolp: np.ndarray, angle: np.ndarray, cfg: Reconstruction, b: int, *,
+                  block: int = 1) -> float:
+    """Noise per normalized Stokes component on segment ``seg`` (:func:`~em3d_core.surface_index.
+    stokes_noise_sigma`), from the central (at most 512 x 512) part of its box: enough samples.
+    ``angle``: the AoLP or the azimuth (the same ``cos 2a``, ``sin 2a`` up to sign)."""
+    def central(sl: slice) -> slice:
+        c = (sl.start + sl.stop - 1) // 2
+        return slice(max(sl.start, c - 256), min(sl.stop, c + 256))
+
+    box = tuple(central(sl) for sl in bbox(seg))
+    return stokes_noise_sigma(dolp[box] * np.cos(2 * angle[box]), dolp[box] * np.sin(2 * angle[box]), seg[box],
+                              smooth_px=cfg.stokes_sigma_px if b > 1 else 0.0, block=block)
+
+
+def debiased_dolp(dolp: np.ndarray, aolp: np.ndarray, labels: np.ndarray, segments, cfg: Reconstruction,
+                   b: int) -> np.ndarray:
+    """The DoLP with its noise bias removed per segment (:func:`~em3d_core.surface_index.debias_dolp`,
+    3 x 3 mean of DoLP^2 within the segment): a frontal surface's DoLP is mostly noise, and read as
+    it is, its zenith comes out tens of degrees steep. Pixels outside the segments keep their DoLP."""
+    out = np.array(dolp, dtype=np.float32, copy=True)
+    for k in segments:
+        seg = labels == k
+        box = bbox(seg)
+        if box is None:
+            continue
+        sigma = stokes_noise(seg, dolp, aolp, cfg, b)
+        sb = seg[box]
+        out[box][sb] = debias_dolp(dolp[box], sigma, mask=sb, size=3)[sb]
+    return out
+
+
+
+@dataclass
+class SurfaceIndex:
+    """Stage 6's result: per segment label its index ``n_s`` (the assumed ``initial_ns`` where
+    ``unresolved``), its 1-sigma ``sigma`` (relief fits only) and ``families`` (family, score) after the
+    relief test; on the working grid the zenith ``theta`` (rad) at that index, the final azimuth ``phi``
+    and the unit ``normals`` (h, w, 3) toward the camera (NaN where either angle is missing)."""
+
+    n_s: dict[int, float]
+    sigma: dict[int, float]
+    unresolved: set[int]
+    families: dict[int, tuple[str, float]]
+    theta: np.ndarray
+    phi: np.ndarray
+    normals: np.ndarray
+
+
+def surface_indices(azimuth: Azimuth, labels: np.ndarray, dolp: np.ndarray, aolp: np.ndarray, theta_raw: np.ndarray,
+                    cue: DepthCue, camera: Camera, b: int, cfg: Reconstruction, *, improved: bool,
+                    s0: np.ndarray | None, rv: np.ndarray, ru: np.ndarray,
+                    rays: np.ndarray | None = None) -> SurfaceIndex:
+    """n_s of every segment with an azimuth, and the normals (stage 6; see the module docstring).
+
+    ``theta_raw``: stage 1's zeniths at ``initial_ns``; ``s0``: the working grid's S0 (the relief fit's
+    texture-energy weights); ``rv``, ``ru``: the grid's cue-cell coordinates; ``rays``: the working
+    grid's unit rays if already built (else strip by strip).
+    """
+    shape = labels.shape
+    n_seg = int(labels.max())
+    families = dict(azimuth.families)
+    phi = azimuth.phi.copy()
+    relief: dict[int, ReliefFit] = {}
+    if improved:
+        # the segments' relief fits are independent: side by side, the largest (label 1) first
+        members = list(families)
+        fits = map_parallel(lambda k: relief_index(k, labels, dolp, azimuth.phi, cue, camera, b, cfg, s0=s0,
+                                                   hypotheses=HYPOTHESES[:1] if k in azimuth.joint else HYPOTHESES),
+                            members)
+        relief = dict(zip(members, fits))
+    ns: dict[int, float] = {}
+    sigmas: dict[int, float] = {}
+    unresolved: set[int] = set()
+    theta = np.full(shape, np.nan)
+    s22_cache: list[np.ndarray] = []
+
+    def s22() -> np.ndarray:
+        """Pixels usable by Eq. S22 (built once, only where Eq. S22 runs)."""
+        if not s22_cache:
+            edge = ndimage.binary_erosion(labels > 0, iterations=2) if n_seg else np.zeros(shape, bool)
+            cue_valid_px = nearest_cells(cue.valid, rv, ru)
+            s22_cache.append(edge & cue_valid_px & np.isfinite(azimuth.theta_depth) & np.isfinite(dolp))
+        return s22_cache[0]
+
+    # improved, optionally: the zeniths from the noise-debiased DoLP (the relief fit reads it so)
+    dolp_z = (debiased_dolp(dolp, aolp, labels, list(families), cfg, b)
+              if improved and cfg.zenith_debiased_dolp else dolp)
+    for k in range(1, n_seg + 1):
+        seg = labels == k
+        if k not in families:
+            continue
+        if improved:
+            fit = relief[k]
+            nk, sigmas[k] = fit.n_s, fit.sigma
+            if np.isfinite(nk):
+                if k not in azimuth.joint:       # (the joint solve already fixed the azimuth and family)
+                    phi[seg] = wrap_angle(phi[seg] + fit.shift)
+                    families[k] = (fit.family, fit.margin)
+                if not fit.determined:
+                    unresolved.add(k)
+            else:                        # too few windows on the segment: Eq. S22, weighted
+                sel = seg & s22() & (dolp > cfg.min_dolp)
+                wts = index_sensitivity(dolp[sel], cfg.initial_ns)
+                nk = fit_surface_index(dolp[sel], azimuth.theta_depth[sel], weights=wts, ns_min=cfg.ns_min,
+                                       ns_max=cfg.ns_max, method="bounded", xatol=1e-4)
+                if cfg.ns_max_sigma > 0:     # an index without an uncertainty cannot meet the bound on it
+                    unresolved.add(k)
+            # an index on the search bounds means the cue's relief did not determine it: use and
+            # report the assumed index (the paper's initial 1.5), flagged n_s_resolved = false
+            if not np.isfinite(nk) or min(nk - cfg.ns_min, cfg.ns_max - nk) < 0.02:
+                unresolved.add(k)
+        else:
+            sel = seg & s22()
+            nk = fit_surface_index(dolp[sel], azimuth.theta_depth[sel], ns_min=cfg.ns_min, ns_max=cfg.ns_max,
+                                   method="grid")
+        if not np.isfinite(nk):
+            nk = cfg.initial_ns
+        ns[k] = cfg.initial_ns if k in unresolved else nk
+        n_use = cfg.initial_ns if k in unresolved else nk
+        if dolp_z is dolp and n_use == cfg.initial_ns:
+            np.copyto(theta, theta_raw, where=seg)      # stage 1's zeniths are those of the initial index
+        else:
+            zenith_into(theta, dolp_z, n_use, seg)
+    normals = normals_about_rays(theta, phi, rays if rays is not None else
+                                 (lambda rows: grid_rays(camera, shape, b, rows=rows)[2]))
+    have = np.isfinite(theta) & np.isfinite(phi)
+    if not have.all():
+        normals[~have] = np.nan
+    return SurfaceIndex(ns, sigmas, unresolved, families, theta, phi, normals)
