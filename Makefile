@@ -31,6 +31,7 @@ demo: setup
 test: setup
 	$(PY) -m pytest -q
 
+# every area of benchmark/speed/ (one alone: python -m benchmark.speed.AREA, e.g. reconstruct)
 bench: setup
 	$(PY) -m benchmark.speed
 

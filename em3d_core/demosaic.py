@@ -32,7 +32,7 @@ Three methods:
     differences are not; the difference model of ``"newton"`` then holds exactly in the log
     domain. ``c = 0.01 * mean(I)`` (plus a tiny floor) keeps the logarithm well-conditioned on dark,
     noisy pixels and keeps the method exposure-invariant. Measured on the known smooth-plus-textured
-    field (``benchmark/speed_polarimetry.py``), it beats bilinear on S0, DoLP and AoLP, whereas the
+    field (``benchmark/speed/polarimetry.py``), it beats bilinear on S0, DoLP and AoLP, whereas the
     plain ``"newton"`` beats bilinear on S0 and AoLP but not on DoLP.
 
 All three return float64 (4, H, W) intensities at full resolution and registered: each channel's

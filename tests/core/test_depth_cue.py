@@ -114,7 +114,7 @@ def test_pooling_in_batches_equals_pooling_the_whole_grid(rng, monkeypatch):
 @pytest.mark.parametrize("z", [0.5, 0.8, 1.25, 1.4,
                                pytest.param(1.8, marks=pytest.mark.xfail(strict=True, reason=(
                                    "DOE PSF at 1.8 m: the cepstrum's lobe axis departs from the centroid "
-                                   "calibration by 0.5-2.5 % (python -m benchmark.cue_confidence)")))])
+                                   "calibration by 0.5-2.5 % (python -m studies.cue_confidence)")))])
 def test_textured_plane_through_the_doe_psf_within_half_percent(psf_stack, z):
     """The same check through the em3d-prototype DOE's simulated PSF (not the two-lobe model) and its
     shipped calibration: the raw cepstrum depth of a textured plane within 0.5 % (measured, seeds 0-2:

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from benchmark.cue_confidence import (bias_by_depth, confidence_table, main, suggest_threshold, threshold_curve,
+from studies.cue_confidence import (bias_by_depth, confidence_table, main, suggest_threshold, threshold_curve,
                                       window_truth)
 from em3d_core.depth_cue import DepthCue
 from em3d_core.metrics import Truth

@@ -17,7 +17,7 @@ The process keeps its freed memory for reuse (:func:`em3d_core.runtime.retain_fr
 touch costs ~10 us per 4 KiB page in the project's virtual machines. ``--system-malloc`` measures
 without it.
 
-Usage: python -m benchmark.speed_reconstruct [--repeat N] [--skip-paper] [--system-malloc]
+Usage: python -m benchmark.speed.reconstruct [--repeat N] [--skip-paper] [--system-malloc]
 """
 from __future__ import annotations
 
@@ -26,6 +26,7 @@ import dataclasses
 import os
 import resource
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -108,7 +109,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     ap.add_argument("--skip-paper", action="store_true")
     ap.add_argument("--system-malloc", action="store_true",
                     help="leave glibc's defaults (freed full-grid blocks go back to the system)")
-    args = ap.parse_args(argv)
+    args = ap.parse_args([] if argv is None else argv)     # benchmark.speed calls main() bare
     if not args.system_malloc:
         from em3d_core.runtime import retain_freed_memory
         print(f"freed memory kept for reuse: {retain_freed_memory()}")
@@ -147,4 +148,4 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])

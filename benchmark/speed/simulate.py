@@ -11,7 +11,7 @@ Prints:
 The PSF stack comes from ``em3d_sim.optics.build_psf_stack`` (its disk cache; building it the first
 time is timed apart).
 
-Usage: python -m benchmark.speed_simulate [--scene PATH] [--spp N] [--roi X,Y,W,H] [--skip-render]
+Usage: python -m benchmark.speed.simulate [--scene PATH] [--spp N] [--roi X,Y,W,H] [--skip-render]
 """
 from __future__ import annotations
 
@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--spp", type=int, default=64)
     ap.add_argument("--roi", default=DEFAULT_ROI, help="window X,Y,W,H (default 612,512,1224,1024)")
     ap.add_argument("--skip-render", action="store_true", help="only the full-frame imaging")
-    args = ap.parse_args([] if argv is None else argv)   # benchmark.speed calls main() with its own argv
+    args = ap.parse_args([] if argv is None else argv)   # benchmark.speed calls main() bare
 
     ctx = mp.get_context("spawn")
     q = ctx.Queue()

@@ -1,4 +1,4 @@
-"""End to end n_s on a simulated diffuse_polarized sphere (benchmark.study_ns_sphere): the claim is
+"""End to end n_s on a simulated diffuse_polarized sphere (studies.ns_sphere): the claim is
 honest where the cue cannot carry the index."""
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ def test_simulated_sphere_index_is_within_its_uncertainty_and_never_claimed_wron
     index within 0.03 (gates n_s_wrong). Before the robust start of the relief fit its squared
     misfit, flat under a few wrong cepstrum peaks, gave 1.403 for 1.6 and 1.440 for 1.8 with sigma
     0.03 (6 and 13 sigma off)."""
-    from benchmark.study_ns_sphere import SphereSetup, measure, simulated
+    from studies.ns_sphere import SphereSetup, measure, simulated
 
     m = measure(simulated(SphereSetup(), n_true, tmp_path, psf_stack=psf_stack), n_true)
     n_fit, sigma, _ = m["fit"]

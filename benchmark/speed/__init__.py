@@ -1,8 +1,22 @@
-"""Speed benchmarks of every area: ``python -m benchmark.speed`` (``make bench``).
+"""Speed benchmarks of every area: ``python -m benchmark.speed [AREA ...]`` (``make bench``).
 
-Runs ``main()`` of every ``benchmark/speed_*.py`` (each area writes its own: polarimetry, PSF,
-simulation, reconstruction, datasets), in name order, each in this process, and prints their numbers
-under a header; a module that fails is reported and the others still run. Exit status 1 when any failed.
+Each module of this package is one area and runs alone as ``python -m benchmark.speed.<area>``:
+
+============  =================================================================================
+``dataset``   ``em3d dataset generate`` throughput, samples per minute with 1 and 2 workers
+``polarimetry``  a full frame's polarimetry, every demosaicking method, time and accuracy
+``psf``       the em3d-prototype PSF stack, cold and from the cache
+``reconstruct``  one full 2448 x 2048 frame end to end, per stage, and peak memory
+``simulate``  render against imaging + sensor, and full-frame imaging
+============  =================================================================================
+
+(``cli``, the whole ``em3d reconstruct`` process split into imports, read, reconstruct, write and
+figures, goes here as ``benchmark/speed/cli.py``: the areas are found by file, so adding the module
+is all it takes.)
+
+``python -m benchmark.speed`` runs ``main()`` of every area (or of the areas named), in name order,
+each in this process, and prints their numbers under a header; an area that fails is reported and the
+others still run. Exit status 1 when any failed.
 """
 from __future__ import annotations
 
@@ -18,18 +32,18 @@ HERE = Path(__file__).resolve().parent
 
 
 def speed_modules(only: list[str] | None = None, *, folder: Path = HERE) -> list[Path]:
-    """The ``speed_<area>.py`` files of ``folder`` (filtered by ``only`` areas), in name order."""
-    files = sorted(folder.glob("speed_*.py"))
+    """The area modules (``<area>.py``) of ``folder`` (filtered by ``only`` areas), in name order;
+    ``__init__.py``, ``__main__.py`` and other ``_``-prefixed files are not areas."""
+    files = sorted(f for f in folder.glob("*.py") if not f.stem.startswith("_"))
     if only:
-        files = [f for f in files if f.stem.removeprefix("speed_") in only or f.stem in only]
+        files = [f for f in files if f.stem in only]
     return files
 
 
 def _load(path: Path):
-    name = f"benchmark.{path.stem}"
     if path.parent == HERE:
-        return importlib.import_module(name)
-    spec = importlib.util.spec_from_file_location(name, path)
+        return importlib.import_module(f"{__name__}.{path.stem}")
+    spec = importlib.util.spec_from_file_location(f"{__name__}.{path.stem}", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -42,7 +56,7 @@ def main(argv: list[str] | None = None, *, folder: Path = HERE) -> int:
     args = ap.parse_args(argv)
     mods = speed_modules(args.areas, folder=folder)
     if not mods:
-        print("no benchmark/speed_*.py found" + (f" for {args.areas}" if args.areas else ""))
+        print(f"no speed benchmark in {folder}" + (f" for {args.areas}" if args.areas else ""))
         return 1 if args.areas else 0
     failed = []
     for path in mods:
@@ -64,7 +78,3 @@ def main(argv: list[str] | None = None, *, folder: Path = HERE) -> int:
         print(f"=== {name}: {time.perf_counter() - t0:.1f} s ===\n", flush=True)
     print(f"{len(mods) - len(failed)}/{len(mods)} speed benchmarks ran" + (f"; failed: {', '.join(failed)}" if failed else ""))
     return 1 if failed else 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

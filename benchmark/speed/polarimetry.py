@@ -13,7 +13,7 @@ Prints, for the IMX250MZR sensor (the camera dataclass defaults):
   and the errors are over every pixel of the frame, borders included; then the same with shot and
   read noise added (the sensor's full well and read noise; RMSE only).
 
-Usage: python -m benchmark.speed_polarimetry [--repeat N] [--seed S]
+Usage: python -m benchmark.speed.polarimetry [--repeat N] [--seed S]
 """
 from __future__ import annotations
 

@@ -34,7 +34,7 @@ the same grazing weights (:func:`em3d_core.reconstruct._grazing_weights` at the 
 
 The default noise ``sigma_w = 0.0044`` is the simulated cue's per-window spread on the 15 mm sphere
 at 0.52 m, ~2.3 mm (0.44 % of 0.52 m): the robust spread of cue minus truth window depth that
-``python -m benchmark.study_ns_sphere --diagnose`` prints, quoted in README.md ("the cue's ~2.3 mm
+``python -m studies.ns_sphere --diagnose`` prints, quoted in README.md ("the cue's ~2.3 mm
 per window ... limits the index"). ``valid_share = 0.47`` is the share of the sphere's windows with
 a confident depth in those simulations; the bound scales the number of windows by it as if the
 valid windows were a random subset (on real frames the voids gather where the texture is weak).
@@ -49,14 +49,14 @@ sphere and 0.044-0.106 for a 15 mm one in 1024 px (n 1.4-1.8; the simulated fits
 the fit is within ~1.3x of what the cue allows), 0.009-0.022 for a 30 mm sphere on the full sensor.
 A dn of 0.01 moves the 15 mm sphere's windows by 0.02-0.05 mm rms against 2.3 mm of noise each;
 0.01 there needs a cue of 0.2-0.5 mm per window. Two approximations, both checked by
-tests/benchmark/test_ns_bound.py: the valid windows are taken as a random subset (were they the
+tests/studies/test_ns_bound.py: the valid windows are taken as a random subset (were they the
 apex-most 47 %, the bound would be ~3x larger; the limb-most, ~1.5x), and the overlap factor
 ``window_correlation`` is that of a plain mean, ~4 % conservative for the fit's J-weighted
 combination (linearized fits of 20000 draws of overlapping-window noise).
 
 Usage::
 
-    python -m benchmark.ns_bound [--radius 0.0075 0.015 0.03] [--front 0.52] [--n 1.4 1.5 1.6 1.7 1.8]
+    python -m studies.ns_bound [--radius 0.0075 0.015 0.03] [--front 0.52] [--n 1.4 1.5 1.6 1.7 1.8]
         [--sigma-window 0.0044] [--valid-share 0.47] [--size 1024|full] [--out FILE] [--force]
 
 A few seconds per radius on 2 cores (one sparse factorization per index, three solves).
@@ -73,7 +73,7 @@ from typing import Any, Callable
 import numpy as np
 from scipy import ndimage
 
-from benchmark.study_ns_sphere import FULL_H, FULL_W, centred_roi
+from studies.ns_sphere import FULL_H, FULL_W, centred_roi
 from em3d_core.camera import Camera
 from em3d_core.errors import InputError
 
@@ -118,7 +118,7 @@ class BoundSetup:
 
 def sphere_roi(size_px: int | None) -> tuple[int, int, int, int]:
     """Sensor window (x, y, w, h): the centred ``size_px`` square (even origin, as
-    :class:`benchmark.study_ns_sphere.SphereSetup` places it), or the full sensor for None."""
+    :class:`studies.ns_sphere.SphereSetup` places it), or the full sensor for None."""
     return (0, 0, FULL_W, FULL_H) if size_px is None else centred_roi(size_px)
 
 
@@ -347,7 +347,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = _Parser(prog="python -m benchmark.ns_bound", description=__doc__.splitlines()[0])
+    ap = _Parser(prog="python -m studies.ns_bound", description=__doc__.splitlines()[0])
     ap.add_argument("--radius", type=float, nargs="+", default=[0.0075, 0.015, 0.03], help="sphere radii (m)")
     ap.add_argument("--front", type=float, default=0.52, help="distance of the nearest point (m)")
     ap.add_argument("--n", type=float, nargs="+", default=[1.4, 1.5, 1.6, 1.7, 1.8], help="true indices")

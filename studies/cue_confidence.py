@@ -22,7 +22,7 @@ Writes ``cue_confidence.json`` (the tables, every setting, the runs with their s
 ``cue_confidence.png`` (|e| against confidence; outliers and kept share against the threshold; bias
 against depth) into ``--out``.
 
-Usage: python -m benchmark.cue_confidence [--suite paper] [--runs NAME_OR_PREFIX* ...] --out DIR [--force]
+Usage: python -m studies.cue_confidence [--suite paper] [--runs NAME_OR_PREFIX* ...] --out DIR [--force]
 """
 from __future__ import annotations
 

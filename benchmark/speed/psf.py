@@ -13,7 +13,7 @@ Prints, for the shipped ``em3d-prototype`` camera (64 depths x 7 wavelengths, 12
 
 Timings on a shared machine vary with its load: the load average is printed beside them.
 
-Usage: python -m benchmark.speed_psf [--repeat N]
+Usage: python -m benchmark.speed.psf [--repeat N]
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The Cramer-Rao bound on the relief fit's n_s (benchmark.ns_bound): its model, its formula against the
+"""The Cramer-Rao bound on the relief fit's n_s (studies.ns_bound): its model, its formula against the
 real estimator on noisy draws, its invariants and its command line."""
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from benchmark.ns_bound import BoundSetup, index_bound, main, relief_jacobian, sphere_case
+from studies.ns_bound import BoundSetup, index_bound, main, relief_jacobian, sphere_case
 from em3d_core.surface_index import fit_relief_index, window_average_matrix, window_correlation
 
 #: a 7.5 mm sphere at 0.52 m is ~486 px across: it fills the 512 px window (60 cue windows on it)

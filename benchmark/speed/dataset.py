@@ -12,12 +12,13 @@ the real simulator on a LocalCluster, and prints:
 
 The machine's load average is printed with the numbers: on a shared machine they are noisy.
 
-Usage: python -m benchmark.speed_dataset [--n N] [--window W] [--spp S] [--workers 1,2]
+Usage: python -m benchmark.speed.dataset [--n N] [--window W] [--spp S] [--workers 1,2]
 """
 from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -46,11 +47,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--window", type=int, default=32, help="square window side, pixels (default 32)")
     ap.add_argument("--spp", type=int, default=4, help="samples per pixel (default 4)")
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts (default 1,2)")
-    args = ap.parse_args(argv)
+    args = ap.parse_args([] if argv is None else argv)     # benchmark.speed calls main() bare
     counts = [int(w) for w in args.workers.split(",")]
     import os
 
-    print(f"speed_dataset: {args.n} samples, window {args.window}x{args.window} px, spp {args.spp}, "
+    print(f"speed dataset: {args.n} samples, window {args.window}x{args.window} px, spp {args.spp}, "
           f"real simulator, LocalCluster on {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
     with tempfile.TemporaryDirectory(prefix="em3d_speed_dataset_") as tmp:
         # warm the PSF cache and drjit's kernel cache so that neither run pays for them alone
@@ -64,4 +65,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])

@@ -42,7 +42,7 @@ Simulations are cached under ``--cache`` (key: every scene setting), so a re-run
 
 Usage::
 
-    python -m benchmark.study_ns_sphere [--n 1.4 1.6 1.8] [--radius 0.015] [--front 0.52]
+    python -m studies.ns_sphere [--n 1.4 1.6 1.8] [--radius 0.015] [--front 0.52]
         [--size 1024] [--spp 4] [--layers 32] [--wall 0] [--texture 0.0001] [--contrast 0.9]
         [--diagnose] [--cache DIR]
 
