@@ -1,4 +1,6 @@
-"""The material library (``em3d_core/materials.toml``) and its mapping onto polarized Mitsuba BSDFs.
+"""Materials: the :class:`Material` and :class:`Texture` dataclasses, their validation from a TOML table
+(a library entry or a scene's inline table), the library (``em3d_core/materials.toml``), and the mapping
+onto polarized Mitsuba BSDFs. :mod:`em3d_sim.scene` resolves its objects' materials here.
 
 Every model maps onto a BSDF that carries the full Mueller matrix (DESIGN.md, "Scene files"):
 
@@ -20,19 +22,56 @@ renderer turns into a Mitsuba tensor.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from em3d_core.errors import InputError
-from em3d_sim.scene import Material, material_from_dict, read_toml
+from em3d_core.material_id import MATERIALS_PATH
+from em3d_sim.fields import in_range, no_unknown, nonneg, positive, read_toml, table, text
 
-LIBRARY_PATH = Path(__file__).resolve().parents[1] / "em3d_core" / "materials.toml"
+MODELS = ("diffuse_polarized", "plastic", "conductor", "dielectric")
+TEXTURES = ("noise", "checker", "image")
+#: the library: ``em3d_core/materials.toml``, shared with the core's material identification
+LIBRARY_PATH = MATERIALS_PATH
 #: BSDF plugins that depolarize: never emitted by :func:`bsdf_dict`
 DEPOLARIZING_BSDFS = frozenset({"roughdielectric", "diffuse", "plastic", "roughplastic", "thindielectric",
                                 "principled"})
+#: keys of an inline material table of a scene
+_MATERIAL_KEYS = {"model", "ior", "albedo", "roughness", "k", "metal", "texture", "source", "note", "base", "name"}
+
+
+@dataclass(frozen=True)
+class Texture:
+    """Albedo modulation: ``albedo * (1 + contrast * t)``, t in [-1, 1] (noise, checker) or the image.
+
+    ``scale_m`` is the feature size (noise correlation length, checker square side) in metres, or for
+    an image the side of the surface area one copy of the image covers.
+    """
+
+    kind: str
+    scale_m: float = 0.005
+    contrast: float = 0.1
+    path: Path | None = None
+
+
+@dataclass(frozen=True)
+class Material:
+    """A resolved material: the model, its refractive index near 800 nm and its parameters."""
+
+    name: str
+    model: str
+    ior: float
+    albedo: float = 0.5
+    roughness: float = 0.1
+    k: float = 0.0
+    metal: str = ""
+    texture: Texture | None = None
+    source: str = ""
 
 
 @functools.lru_cache(maxsize=4)
@@ -64,9 +103,80 @@ def load_library(path: str | Path | None = None) -> dict[str, Material]:
 
     Returns
     -------
-    dict mapping name -> :class:`~em3d_sim.scene.Material` (ior near 800 nm, model, parameters).
+    dict mapping name -> :class:`Material` (ior near 800 nm, model, parameters).
     """
     return dict(_load(str(path or LIBRARY_PATH)))
+
+
+def resolve_material(value: Any, library: dict[str, Material], key: str, base_dir: Path) -> Material:
+    """A library name, or an inline table (optionally ``base = NAME`` plus overrides), as a Material."""
+    if isinstance(value, str):
+        if value not in library:
+            raise InputError(f"unknown material {value!r}; the library has {', '.join(sorted(library))}",
+                             field=key)
+        return library[value]
+    table(value, key)
+    no_unknown(value, _MATERIAL_KEYS, key)
+    base: dict[str, Any] = {}
+    if "base" in value:
+        bname = text(value["base"], f"{key}.base")
+        if bname not in library:
+            raise InputError(f"unknown material {bname!r}; the library has {', '.join(sorted(library))}",
+                             field=f"{key}.base")
+        base = dataclasses.asdict(library[bname])
+        base["texture"] = library[bname].texture
+    merged = {**base, **{k: v for k, v in value.items() if k not in ("base", "note")}}
+    merged.setdefault("name", value.get("base", "inline"))
+    return material_from_dict(merged, key=key, base_dir=base_dir)
+
+
+def material_from_dict(d: dict[str, Any], *, key: str, base_dir: Path | None = None) -> Material:
+    """Validate one material table (library entry or inline) into a :class:`Material`."""
+    model = text(d.get("model", ""), f"{key}.model")
+    if model not in MODELS:
+        raise InputError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}", field=f"{key}.model")
+    if "ior" not in d:
+        raise InputError("missing ior (refractive index near 800 nm)", field=f"{key}.ior")
+    ior = positive(d["ior"], f"{key}.ior")
+    if model != "conductor" and not ior > 1.0:
+        raise InputError(f"a dielectric index must exceed 1, got {ior}", field=f"{key}.ior")
+    kw: dict[str, Any] = {"name": text(d.get("name", "inline"), f"{key}.name"), "model": model, "ior": ior,
+                          "source": text(d.get("source", ""), f"{key}.source")}
+    if "albedo" in d:
+        kw["albedo"] = in_range(d["albedo"], 0, 1, f"{key}.albedo")
+    if "roughness" in d:
+        kw["roughness"] = in_range(d["roughness"], 0, 1, f"{key}.roughness")
+    if "k" in d:
+        kw["k"] = nonneg(d["k"], f"{key}.k")
+    if "metal" in d:
+        kw["metal"] = text(d["metal"], f"{key}.metal")
+    if model == "conductor" and not kw.get("k", 0) > 0:
+        raise InputError("a conductor needs its extinction coefficient k > 0 at 800 nm", field=f"{key}.k")
+    tex = d.get("texture")
+    if isinstance(tex, Texture) or tex is None:
+        kw["texture"] = tex
+    else:
+        kw["texture"] = _texture(tex, f"{key}.texture", base_dir)
+    return Material(**kw)
+
+
+def _texture(d: Any, key: str, base_dir: Path | None) -> Texture:
+    table(d, key)
+    kind = text(d.get("kind", ""), f"{key}.kind")
+    if kind not in TEXTURES:
+        raise InputError(f"unknown texture kind {kind!r}; choose one of {', '.join(TEXTURES)}", field=f"{key}.kind")
+    no_unknown(d, {"kind", "scale_m", "contrast"} | ({"path"} if kind == "image" else set()), key)
+    kw: dict[str, Any] = {"kind": kind, "scale_m": positive(d.get("scale_m", 0.005), f"{key}.scale_m"),
+                          "contrast": in_range(d.get("contrast", 0.1), 0, 1, f"{key}.contrast")}
+    if kind == "image":
+        if "path" not in d:
+            raise InputError("an image texture needs 'path'", field=f"{key}.path")
+        rel = text(d["path"], f"{key}.path")
+        p = ((base_dir or Path.cwd()) / rel).resolve()
+        if not p.is_file():
+            raise InputError(f"texture image {rel!r} not found", field=f"{key}.path")
+        kw["path"] = p
+    return Texture(**kw)
 
 
 def bsdf_dict(material: Material, *, albedo_map: np.ndarray | None = None) -> dict[str, Any]:

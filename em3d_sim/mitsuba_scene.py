@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from em3d_sim.materials import bsdf_dict
-from em3d_sim.scene import MESH_UNITS, Light, Material, Scene, SceneObject, Texture
+from em3d_sim.materials import Material, Texture, bsdf_dict
+from em3d_sim.scene import MESH_UNITS, Light, Scene, SceneObject
 
 #: Mitsuba sensor to_world for the OpenCV frame: image right = +x, image down = +y, forward = +z
 CAMERA_TO_WORLD = np.diag([-1.0, -1.0, 1.0, 1.0])

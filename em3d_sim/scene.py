@@ -31,17 +31,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from em3d_core.errors import InputError
+from em3d_sim.fields import (flag, floats, in_range, integer, ints, no_unknown, nonneg, positive, positive_int,
+                             read_toml, table, text)
+from em3d_sim.materials import Material, load_library, resolve_material
 
 SHAPES = ("sphere", "box", "cylinder", "plane", "disk", "mesh")
 LIGHTS = ("floodlight", "ambient", "sun")
-MODELS = ("diffuse_polarized", "plastic", "conductor", "dielectric")
-TEXTURES = ("noise", "checker", "image")
 MESH_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
 
@@ -60,42 +60,12 @@ _LIGHT_KEYS: dict[str, set[str]] = {
     "ambient": {"kind", "intensity"},
     "sun": {"kind", "intensity", "direction", "sky_intensity"},
 }
-_MATERIAL_KEYS = {"model", "ior", "albedo", "roughness", "k", "metal", "texture", "source", "note", "base", "name"}
 _TOP_KEYS = {"name", "description", "camera", "render", "lights", "objects"}
 _CAMERA_SECTIONS = ("sensor", "optics", "illumination", "reconstruction")
 _RENDER_KEYS = {"spp", "seed", "max_depth", "layers", "exposure", "exposure_percentile", "exposure_fill"}
 
 
 # ------------------------------------------------------------------------------------ dataclasses
-@dataclass(frozen=True)
-class Texture:
-    """Albedo modulation: ``albedo * (1 + contrast * t)``, t in [-1, 1] (noise, checker) or the image.
-
-    ``scale_m`` is the feature size (noise correlation length, checker square side) in metres, or for
-    an image the side of the surface area one copy of the image covers.
-    """
-
-    kind: str
-    scale_m: float = 0.005
-    contrast: float = 0.1
-    path: Path | None = None
-
-
-@dataclass(frozen=True)
-class Material:
-    """A resolved material: the model, its refractive index near 800 nm and its parameters."""
-
-    name: str
-    model: str
-    ior: float
-    albedo: float = 0.5
-    roughness: float = 0.1
-    k: float = 0.0
-    metal: str = ""
-    texture: Texture | None = None
-    source: str = ""
-
-
 @dataclass(frozen=True)
 class SceneObject:
     """One object of the scene; ``id`` is its index in the file (the truth ``material`` channel)."""
@@ -230,16 +200,6 @@ def load_scene(path: str | Path) -> Scene:
     return scene_from_dict(read_toml(path, what="scene file"), path=path)
 
 
-def read_toml(path: Path, *, what: str = "file") -> dict[str, Any]:
-    """Parsed TOML of ``path``; a missing file or bad TOML is an InputError naming the file."""
-    if not path.is_file():
-        raise InputError(f"no such {what}", path=path)
-    try:
-        return tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"not valid TOML ({exc})", path=path) from None
-
-
 def scene_from_dict(data: dict[str, Any], *, path: str | Path | None = None,
                     library: dict[str, Material] | None = None) -> Scene:
     """Validate parsed scene TOML ``data`` (see :func:`load_scene`); relative paths resolve from
@@ -256,38 +216,37 @@ def scene_from_dict(data: dict[str, Any], *, path: str | Path | None = None,
 
 def _parse(data: Any, base_dir: Path, where: Path | None, library: dict[str, Material] | None) -> Scene:
     if library is None:
-        from em3d_sim.materials import load_library
         library = load_library()
-    _table(data, "scene")
-    _no_unknown(data, _TOP_KEYS, "")
-    name = _str(data.get("name", where.stem if where else "scene"), "name")
-    description = _str(data.get("description", ""), "description")
+    table(data, "scene")
+    no_unknown(data, _TOP_KEYS, "")
+    name = text(data.get("name", where.stem if where else "scene"), "name")
+    description = text(data.get("description", ""), "description")
 
-    cam_data = _table(data.get("camera", {}), "camera")
-    _no_unknown(cam_data, {"preset", "roi", *_CAMERA_SECTIONS}, "camera")
+    cam_data = table(data.get("camera", {}), "camera")
+    no_unknown(cam_data, {"preset", "roi", *_CAMERA_SECTIONS}, "camera")
     roi = None
     if "roi" in cam_data:
-        roi = tuple(_ints(cam_data["roi"], 4, "camera.roi"))
+        roi = tuple(ints(cam_data["roi"], 4, "camera.roi"))
         if roi[2] <= 0 or roi[3] <= 0:
             raise InputError(f"window width and height must be positive, got {list(roi)}", field="camera.roi")
-    overrides = {s: dict(_table(cam_data[s], f"camera.{s}")) for s in _CAMERA_SECTIONS if s in cam_data}
-    camera = CameraSpec(preset=_str(cam_data.get("preset", "em3d-prototype"), "camera.preset"), roi=roi,
+    overrides = {s: dict(table(cam_data[s], f"camera.{s}")) for s in _CAMERA_SECTIONS if s in cam_data}
+    camera = CameraSpec(preset=text(cam_data.get("preset", "em3d-prototype"), "camera.preset"), roi=roi,
                         overrides=overrides)
 
-    r = _table(data.get("render", {}), "render")
-    _no_unknown(r, _RENDER_KEYS, "render")
+    r = table(data.get("render", {}), "render")
+    no_unknown(r, _RENDER_KEYS, "render")
     exposure: str | float = r.get("exposure", "auto")
     if isinstance(exposure, str):
         if exposure != "auto":
             raise InputError(f"must be \"auto\" or a positive number, got {exposure!r}", field="render.exposure")
     else:
-        exposure = _pos(exposure, "render.exposure")
+        exposure = positive(exposure, "render.exposure")
     render = RenderSettings(
-        spp=_pos_int(r.get("spp", 64), "render.spp"), seed=_int(r.get("seed", 0), "render.seed"),
-        max_depth=_pos_int(r.get("max_depth", 8), "render.max_depth"),
-        layers=_pos_int(r.get("layers", 32), "render.layers"), exposure=exposure,
-        exposure_percentile=_range(r.get("exposure_percentile", 99.5), 0, 100, "render.exposure_percentile"),
-        exposure_fill=_range(r.get("exposure_fill", 0.7), 0, 1, "render.exposure_fill"),
+        spp=positive_int(r.get("spp", 64), "render.spp"), seed=integer(r.get("seed", 0), "render.seed"),
+        max_depth=positive_int(r.get("max_depth", 8), "render.max_depth"),
+        layers=positive_int(r.get("layers", 32), "render.layers"), exposure=exposure,
+        exposure_percentile=in_range(r.get("exposure_percentile", 99.5), 0, 100, "render.exposure_percentile"),
+        exposure_fill=in_range(r.get("exposure_fill", 0.7), 0, 1, "render.exposure_fill"),
     )
     if render.seed < 0:
         raise InputError("must be >= 0", field="render.seed")
@@ -312,220 +271,70 @@ def _parse(data: Any, base_dir: Path, where: Path | None, library: dict[str, Mat
 
 
 def _light(d: Any, key: str) -> Light:
-    _table(d, key)
-    kind = _str(d.get("kind", ""), f"{key}.kind")
+    table(d, key)
+    kind = text(d.get("kind", ""), f"{key}.kind")
     if kind not in LIGHTS:
         raise InputError(f"unknown light kind {kind!r}; choose one of {', '.join(LIGHTS)}", field=f"{key}.kind")
-    _no_unknown(d, _LIGHT_KEYS[kind], key)
-    kw: dict[str, Any] = {"kind": kind, "intensity": _pos(d.get("intensity", 1.0), f"{key}.intensity")}
+    no_unknown(d, _LIGHT_KEYS[kind], key)
+    kw: dict[str, Any] = {"kind": kind, "intensity": positive(d.get("intensity", 1.0), f"{key}.intensity")}
     if "offset" in d:
-        kw["offset"] = tuple(_floats(d["offset"], 3, f"{key}.offset"))
+        kw["offset"] = tuple(floats(d["offset"], 3, f"{key}.offset"))
     if "size_m" in d:
-        kw["size_m"] = _pos(d["size_m"], f"{key}.size_m")
+        kw["size_m"] = positive(d["size_m"], f"{key}.size_m")
     if "direction" in d:
-        v = _floats(d["direction"], 3, f"{key}.direction")
+        v = floats(d["direction"], 3, f"{key}.direction")
         if math.hypot(*v) == 0:
             raise InputError("must be a non-zero vector", field=f"{key}.direction")
         kw["direction"] = tuple(v)
     if "sky_intensity" in d:
-        kw["sky_intensity"] = _nonneg(d["sky_intensity"], f"{key}.sky_intensity")
+        kw["sky_intensity"] = nonneg(d["sky_intensity"], f"{key}.sky_intensity")
     return Light(**kw)
 
 
 def _object(d: Any, index: int, base_dir: Path, library: dict[str, Material]) -> SceneObject:
     key = f"objects[{index}]"
-    _table(d, key)
-    shape = _str(d.get("shape", ""), f"{key}.shape")
+    table(d, key)
+    shape = text(d.get("shape", ""), f"{key}.shape")
     if shape not in SHAPES:
         raise InputError(f"unknown shape {shape!r}; choose one of {', '.join(SHAPES)}", field=f"{key}.shape")
     allowed = _COMMON_OBJECT_KEYS | set(_SHAPE_KEYS[shape])
-    _no_unknown(d, allowed, key)
+    no_unknown(d, allowed, key)
     for k, required in _SHAPE_KEYS[shape].items():
         if required and k not in d:
             raise InputError(f"a {shape} needs {k!r}", field=f"{key}.{k}")
     if "material" not in d:
         raise InputError("missing material (a library name or an inline table)", field=f"{key}.material")
     kw: dict[str, Any] = {
-        "id": index, "name": _str(d.get("name", f"object{index}"), f"{key}.name"), "shape": shape,
+        "id": index, "name": text(d.get("name", f"object{index}"), f"{key}.name"), "shape": shape,
         "material": resolve_material(d["material"], library, f"{key}.material", base_dir),
-        "score": _bool(d.get("score", True), f"{key}.score"),
+        "score": flag(d.get("score", True), f"{key}.score"),
     }
     if "position" in d:
-        kw["position"] = tuple(_floats(d["position"], 3, f"{key}.position"))
+        kw["position"] = tuple(floats(d["position"], 3, f"{key}.position"))
     if "rotation_deg" in d:
-        kw["rotation_deg"] = tuple(_floats(d["rotation_deg"], 3, f"{key}.rotation_deg"))
+        kw["rotation_deg"] = tuple(floats(d["rotation_deg"], 3, f"{key}.rotation_deg"))
     if "radius" in d:
-        kw["radius"] = _pos(d["radius"], f"{key}.radius")
+        kw["radius"] = positive(d["radius"], f"{key}.radius")
     if "height" in d:
-        kw["height"] = _pos(d["height"], f"{key}.height")
+        kw["height"] = positive(d["height"], f"{key}.height")
     if "size" in d:
         n = 3 if shape == "box" else 2
-        size = _floats(d["size"], n, f"{key}.size")
+        size = floats(d["size"], n, f"{key}.size")
         for i, s in enumerate(size):
             if not s > 0:
                 raise InputError(f"sizes must be positive, got {size}", field=f"{key}.size[{i}]")
         kw["size"] = tuple(size)
     if shape == "mesh":
-        rel = _str(d["path"], f"{key}.path")
+        rel = text(d["path"], f"{key}.path")
         mpath = (base_dir / rel).resolve()
         if not mpath.is_file():
             raise InputError(f"mesh file {rel!r} not found (looked in {mpath.parent})", field=f"{key}.path")
         if mpath.suffix.lower() not in MESH_SUFFIXES:
             raise InputError(f"unsupported mesh format {mpath.suffix!r}; use OBJ, PLY or GLB", field=f"{key}.path")
         kw["path"] = mpath
-        kw["scale"] = _pos(d.get("scale", 1.0), f"{key}.scale")
-        units = _str(d.get("units", "m"), f"{key}.units")
+        kw["scale"] = positive(d.get("scale", 1.0), f"{key}.scale")
+        units = text(d.get("units", "m"), f"{key}.units")
         if units not in MESH_UNITS:
             raise InputError(f"unknown units {units!r}; choose one of {', '.join(MESH_UNITS)}", field=f"{key}.units")
         kw["units"] = units
     return SceneObject(**kw)
-
-
-def resolve_material(value: Any, library: dict[str, Material], key: str, base_dir: Path) -> Material:
-    """A library name, or an inline table (optionally ``base = NAME`` plus overrides), as a Material."""
-    if isinstance(value, str):
-        if value not in library:
-            raise InputError(f"unknown material {value!r}; the library has {', '.join(sorted(library))}",
-                             field=key)
-        return library[value]
-    _table(value, key)
-    _no_unknown(value, _MATERIAL_KEYS, key)
-    base: dict[str, Any] = {}
-    if "base" in value:
-        bname = _str(value["base"], f"{key}.base")
-        if bname not in library:
-            raise InputError(f"unknown material {bname!r}; the library has {', '.join(sorted(library))}",
-                             field=f"{key}.base")
-        base = dataclasses.asdict(library[bname])
-        base["texture"] = library[bname].texture
-    merged = {**base, **{k: v for k, v in value.items() if k not in ("base", "note")}}
-    merged.setdefault("name", value.get("base", "inline"))
-    return material_from_dict(merged, key=key, base_dir=base_dir)
-
-
-def material_from_dict(d: dict[str, Any], *, key: str, base_dir: Path | None = None) -> Material:
-    """Validate one material table (library entry or inline) into a :class:`Material`."""
-    model = _str(d.get("model", ""), f"{key}.model")
-    if model not in MODELS:
-        raise InputError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}", field=f"{key}.model")
-    if "ior" not in d:
-        raise InputError("missing ior (refractive index near 800 nm)", field=f"{key}.ior")
-    ior = _pos(d["ior"], f"{key}.ior")
-    if model != "conductor" and not ior > 1.0:
-        raise InputError(f"a dielectric index must exceed 1, got {ior}", field=f"{key}.ior")
-    kw: dict[str, Any] = {"name": _str(d.get("name", "inline"), f"{key}.name"), "model": model, "ior": ior,
-                          "source": _str(d.get("source", ""), f"{key}.source")}
-    if "albedo" in d:
-        kw["albedo"] = _range(d["albedo"], 0, 1, f"{key}.albedo")
-    if "roughness" in d:
-        kw["roughness"] = _range(d["roughness"], 0, 1, f"{key}.roughness")
-    if "k" in d:
-        kw["k"] = _nonneg(d["k"], f"{key}.k")
-    if "metal" in d:
-        kw["metal"] = _str(d["metal"], f"{key}.metal")
-    if model == "conductor" and not kw.get("k", 0) > 0:
-        raise InputError("a conductor needs its extinction coefficient k > 0 at 800 nm", field=f"{key}.k")
-    tex = d.get("texture")
-    if isinstance(tex, Texture) or tex is None:
-        kw["texture"] = tex
-    else:
-        kw["texture"] = _texture(tex, f"{key}.texture", base_dir)
-    return Material(**kw)
-
-
-def _texture(d: Any, key: str, base_dir: Path | None) -> Texture:
-    _table(d, key)
-    kind = _str(d.get("kind", ""), f"{key}.kind")
-    if kind not in TEXTURES:
-        raise InputError(f"unknown texture kind {kind!r}; choose one of {', '.join(TEXTURES)}", field=f"{key}.kind")
-    _no_unknown(d, {"kind", "scale_m", "contrast"} | ({"path"} if kind == "image" else set()), key)
-    kw: dict[str, Any] = {"kind": kind, "scale_m": _pos(d.get("scale_m", 0.005), f"{key}.scale_m"),
-                          "contrast": _range(d.get("contrast", 0.1), 0, 1, f"{key}.contrast")}
-    if kind == "image":
-        if "path" not in d:
-            raise InputError("an image texture needs 'path'", field=f"{key}.path")
-        rel = _str(d["path"], f"{key}.path")
-        p = ((base_dir or Path.cwd()) / rel).resolve()
-        if not p.is_file():
-            raise InputError(f"texture image {rel!r} not found", field=f"{key}.path")
-        kw["path"] = p
-    return Texture(**kw)
-
-
-# ------------------------------------------------------------------------------------- validators
-def _table(v: Any, key: str) -> dict:
-    if not isinstance(v, dict):
-        raise InputError(f"must be a table, got {type(v).__name__}", field=key)
-    return v
-
-
-def _no_unknown(d: dict, allowed: set[str], key: str) -> None:
-    unknown = sorted(set(d) - set(allowed))
-    if unknown:
-        prefix = f"{key}." if key else ""
-        raise InputError(f"unknown key {unknown[0]!r}; expected one of {', '.join(sorted(allowed))}",
-                         field=f"{prefix}{unknown[0]}")
-
-
-def _str(v: Any, key: str) -> str:
-    if not isinstance(v, str):
-        raise InputError(f"must be a string, got {v!r}", field=key)
-    return v
-
-
-def _bool(v: Any, key: str) -> bool:
-    if not isinstance(v, bool):
-        raise InputError(f"must be true or false, got {v!r}", field=key)
-    return v
-
-
-def _num(v: Any, key: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise InputError(f"must be a finite number, got {v!r}", field=key)
-    return float(v)
-
-
-def _pos(v: Any, key: str) -> float:
-    x = _num(v, key)
-    if not x > 0:
-        raise InputError(f"must be positive, got {v!r}", field=key)
-    return x
-
-
-def _nonneg(v: Any, key: str) -> float:
-    x = _num(v, key)
-    if x < 0:
-        raise InputError(f"must be non-negative, got {v!r}", field=key)
-    return x
-
-
-def _range(v: Any, lo: float, hi: float, key: str) -> float:
-    x = _num(v, key)
-    if not lo <= x <= hi:
-        raise InputError(f"must be in [{lo}, {hi}], got {v!r}", field=key)
-    return x
-
-
-def _int(v: Any, key: str) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise InputError(f"must be an integer, got {v!r}", field=key)
-    return v
-
-
-def _pos_int(v: Any, key: str) -> int:
-    i = _int(v, key)
-    if i <= 0:
-        raise InputError(f"must be a positive integer, got {v!r}", field=key)
-    return i
-
-
-def _floats(v: Any, n: int, key: str) -> list[float]:
-    if not isinstance(v, list) or len(v) != n:
-        raise InputError(f"must be an array of {n} numbers, got {v!r}", field=key)
-    return [_num(x, f"{key}[{i}]") for i, x in enumerate(v)]
-
-
-def _ints(v: Any, n: int, key: str) -> list[int]:
-    if not isinstance(v, list) or len(v) != n:
-        raise InputError(f"must be an array of {n} integers, got {v!r}", field=key)
-    return [_int(x, f"{key}[{i}]") for i, x in enumerate(v)]

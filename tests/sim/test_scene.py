@@ -167,7 +167,7 @@ def test_image_and_checker_textures(tmp_path):
     import imageio.v3 as iio
 
     from em3d_sim.mitsuba_scene import albedo_texture
-    from em3d_sim.scene import material_from_dict
+    from em3d_sim.materials import material_from_dict
 
     img = np.tile(np.array([[50, 150]], np.uint8), (8, 4))
     iio.imwrite(tmp_path / "stripes.png", img)
