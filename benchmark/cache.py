@@ -9,6 +9,7 @@ change to the scene, camera or simulator code simulates again.
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import os
 from functools import lru_cache
@@ -16,7 +17,6 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
 #: core files whose content changes what the simulator writes (the sensor model uses the polarizer
 #: forward model, the camera model and the material library)
 SIMULATOR_CORE_FILES = ("em3d_core/camera.py", "em3d_core/stokes.py", "em3d_core/mosaic.py",
@@ -37,12 +37,19 @@ def simulator_version() -> str:
     except PackageNotFoundError:  # pragma: no cover - running from a source tree without install
         ver = "0+source"
     h = hashlib.sha256()
-    files = sorted((ROOT / "em3d_sim").rglob("*.py")) + [ROOT / f for f in SIMULATOR_CORE_FILES]
-    for f in files:
+    sim_dir = _package_dir("em3d_sim")
+    files = [(f"em3d_sim/{f.relative_to(sim_dir).as_posix()}", f) for f in sorted(sim_dir.rglob("*.py"))]
+    files += [(name, _package_dir("em3d_core") / name.removeprefix("em3d_core/")) for name in SIMULATOR_CORE_FILES]
+    for name, f in files:
         if f.is_file():
-            h.update(str(f.relative_to(ROOT)).encode())
+            h.update(name.encode())
             h.update(f.read_bytes())
     return f"{ver}+{h.hexdigest()[:12]}"
+
+
+def _package_dir(name: str) -> Path:
+    """The folder of the installed (or checked-out) package ``name``, found without importing it."""
+    return Path(importlib.util.find_spec(name).origin).parent
 
 
 def file_digest(path: str | Path) -> str:

@@ -1,7 +1,7 @@
 """Study: the improved method's surface index n_s on a simulated diffuse_polarized sphere, end to end.
 
 For each true index (default 1.4, 1.5, 1.6, 1.7, 1.8) a textured ``diffuse_polarized`` sphere
-(``scenes/calibration_sphere.toml`` with its radius, position, index, the wall's depth and the
+(``benchmark/scenes/calibration_sphere.toml`` with its radius, position, index, the wall's depth and the
 simulator's depth layers replaced) is simulated on a sensor window at the true pitch (Mitsuba,
 layered DH-PSF imaging, sensor noise), reconstructed with ``method="improved"``, and the sphere's
 segment (the label holding most of its scored truth pixels) reports its claimed n_s, the relief
@@ -61,8 +61,9 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
-ROOT = Path(__file__).resolve().parents[1]
-SCENE = ROOT / "scenes" / "calibration_sphere.toml"
+from benchmark.suites import SCENES_DIR
+
+SCENE = SCENES_DIR / "calibration_sphere.toml"
 FULL_W, FULL_H = 2448, 2048
 
 

@@ -24,8 +24,9 @@ import time
 import tracemalloc
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_SCENE = ROOT / "scenes" / "fig4_three_boxes.toml"
+from benchmark.suites import SCENES_DIR
+
+DEFAULT_SCENE = SCENES_DIR / "fig4_three_boxes.toml"
 DEFAULT_ROI = "612,512,1224,1024"
 
 
