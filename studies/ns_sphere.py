@@ -245,6 +245,24 @@ def cue_errors(m: dict[str, Any], z_window: np.ndarray, truth_normals: np.ndarra
     return rows
 
 
+def window_energy(sim_dir: Path) -> np.ndarray:
+    """The squared local intensity (the simulator's noiseless pinhole S0, Gaussian-smoothed over 4 px)
+    that weighs each cue window's depth, to first order, as the cepstrum reads it (frame pixels)."""
+    from em3d_core.io import read_exr
+
+    s0 = ndimage.gaussian_filter(np.asarray(read_exr(sim_dir / "stokes.exr", required=("S0",))["S0"], float), 4.0)
+    return s0 * s0
+
+
+def truth_cue_depths(sim_dir: Path, m: dict[str, Any]) -> np.ndarray:
+    """(gv, gu) the truth depth of each cue window of :func:`measure`'s result ``m``, energy-weighted
+    (:func:`window_energy`): the ``cue=truth`` substitute of the diagnosis."""
+    from em3d_core.io import read_exr
+
+    return truth_window_depths(m["result"].cue, read_exr(sim_dir / "truth.exr", required=("Z",))["Z"],
+                               window_energy(sim_dir))
+
+
 def diagnose(sim_dir: Path, m: dict[str, Any]) -> dict[str, Any]:
     """The refits with substitutes and the cue's error tables (see the module docstring)."""
     from em3d_core.io import read_exr
@@ -253,14 +271,13 @@ def diagnose(sim_dir: Path, m: dict[str, Any]) -> dict[str, Any]:
     truth = read_exr(sim_dir / "truth.exr", required=("Z", "N.X", "N.Y", "N.Z"))
     res = m["result"]
     nrm = np.stack([truth["N.X"], truth["N.Y"], truth["N.Z"]], axis=-1)
-    s0 = ndimage.gaussian_filter(np.asarray(read_exr(sim_dir / "stokes.exr", required=("S0",))["S0"], float), 4.0)
+    w = window_energy(sim_dir)
     z_plain = truth_window_depths(res.cue, truth["Z"])
-    z_energy = truth_window_depths(res.cue, truth["Z"], s0 * s0)      # what the cepstrum reads, to first order
+    z_energy = truth_window_depths(res.cue, truth["Z"], w)      # what the cepstrum reads, to first order
     # the depth the simulator imaged each pixel at: its layer's mid-point in 1/z (em3d_sim.imaging)
     layers = json.loads((sim_dir / "meta.json").read_text())["settings"]["layers"]
     plan = plan_layers(truth["Z"], layers)
-    z_layers = truth_window_depths(res.cue, np.where(np.isfinite(truth["Z"]), plan.depths_m[plan.index], np.nan),
-                                   s0 * s0)
+    z_layers = truth_window_depths(res.cue, np.where(np.isfinite(truth["Z"]), plan.depths_m[plan.index], np.nan), w)
     pinhole = stokes_dolp(sim_dir, res.binning, blurred=False)
     blurred = stokes_dolp(sim_dir, res.binning, blurred=True)
     return {"refits": {
