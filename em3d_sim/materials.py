@@ -2,7 +2,7 @@
 (a library entry or a scene's inline table), the library (``em3d_core/materials.toml``), and the mapping
 onto polarized Mitsuba BSDFs. :mod:`em3d_sim.scene` resolves its objects' materials here.
 
-Every model maps onto a BSDF that carries the full Mueller matrix (DESIGN.md, "Scene files"):
+Every model maps onto a BSDF that carries the full Mueller matrix (docs/design.md, "Scene files"):
 
 ============================  ========================================================================
 ``diffuse_polarized``         ``pplastic`` with ``specular_reflectance = 0``: a depolarized body
