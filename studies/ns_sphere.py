@@ -1,7 +1,7 @@
 """Study: the improved method's surface index n_s on a simulated diffuse_polarized sphere, end to end.
 
 For each true index (default 1.4, 1.5, 1.6, 1.7, 1.8) a textured ``diffuse_polarized`` sphere
-(``scenes/calibration_sphere.toml`` with its radius, position, index, the wall's depth and the
+(``benchmark/scenes/calibration_sphere.toml`` with its radius, position, index, the wall's depth and the
 simulator's depth layers replaced) is simulated on a sensor window at the true pitch (Mitsuba,
 layered DH-PSF imaging, sensor noise), reconstructed with ``method="improved"``, and the sphere's
 segment (the label holding most of its scored truth pixels) reports its claimed n_s, the relief
@@ -42,7 +42,7 @@ Simulations are cached under ``--cache`` (key: every scene setting), so a re-run
 
 Usage::
 
-    python -m benchmark.study_ns_sphere [--n 1.4 1.6 1.8] [--radius 0.015] [--front 0.52]
+    python -m studies.ns_sphere [--n 1.4 1.6 1.8] [--radius 0.015] [--front 0.52]
         [--size 1024] [--spp 4] [--layers 32] [--wall 0] [--texture 0.0001] [--contrast 0.9]
         [--diagnose] [--cache DIR]
 
@@ -61,8 +61,9 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
-ROOT = Path(__file__).resolve().parents[1]
-SCENE = ROOT / "scenes" / "calibration_sphere.toml"
+from benchmark.suites import SCENES_DIR
+
+SCENE = SCENES_DIR / "calibration_sphere.toml"
 FULL_W, FULL_H = 2448, 2048
 
 
@@ -98,7 +99,7 @@ def centred_roi(size_px: int) -> tuple[int, int, int, int]:
 def scene_dict(setup: SphereSetup, n_true: float) -> dict[str, Any]:
     """The calibration sphere's scene TOML (parsed) with this setup's geometry, index and layers."""
     from benchmark.suites import apply_changes
-    from em3d_sim.scene import read_toml
+    from em3d_sim.fields import read_toml
 
     data = read_toml(SCENE, what="scene file")
     changes = {"objects.0.radius": setup.radius_m,
@@ -244,6 +245,24 @@ def cue_errors(m: dict[str, Any], z_window: np.ndarray, truth_normals: np.ndarra
     return rows
 
 
+def window_energy(sim_dir: Path) -> np.ndarray:
+    """The squared local intensity (the simulator's noiseless pinhole S0, Gaussian-smoothed over 4 px)
+    that weighs each cue window's depth, to first order, as the cepstrum reads it (frame pixels)."""
+    from em3d_core.io import read_exr
+
+    s0 = ndimage.gaussian_filter(np.asarray(read_exr(sim_dir / "stokes.exr", required=("S0",))["S0"], float), 4.0)
+    return s0 * s0
+
+
+def truth_cue_depths(sim_dir: Path, m: dict[str, Any]) -> np.ndarray:
+    """(gv, gu) the truth depth of each cue window of :func:`measure`'s result ``m``, energy-weighted
+    (:func:`window_energy`): the ``cue=truth`` substitute of the diagnosis."""
+    from em3d_core.io import read_exr
+
+    return truth_window_depths(m["result"].cue, read_exr(sim_dir / "truth.exr", required=("Z",))["Z"],
+                               window_energy(sim_dir))
+
+
 def diagnose(sim_dir: Path, m: dict[str, Any]) -> dict[str, Any]:
     """The refits with substitutes and the cue's error tables (see the module docstring)."""
     from em3d_core.io import read_exr
@@ -252,14 +271,13 @@ def diagnose(sim_dir: Path, m: dict[str, Any]) -> dict[str, Any]:
     truth = read_exr(sim_dir / "truth.exr", required=("Z", "N.X", "N.Y", "N.Z"))
     res = m["result"]
     nrm = np.stack([truth["N.X"], truth["N.Y"], truth["N.Z"]], axis=-1)
-    s0 = ndimage.gaussian_filter(np.asarray(read_exr(sim_dir / "stokes.exr", required=("S0",))["S0"], float), 4.0)
+    w = window_energy(sim_dir)
     z_plain = truth_window_depths(res.cue, truth["Z"])
-    z_energy = truth_window_depths(res.cue, truth["Z"], s0 * s0)      # what the cepstrum reads, to first order
+    z_energy = truth_window_depths(res.cue, truth["Z"], w)      # what the cepstrum reads, to first order
     # the depth the simulator imaged each pixel at: its layer's mid-point in 1/z (em3d_sim.imaging)
     layers = json.loads((sim_dir / "meta.json").read_text())["settings"]["layers"]
     plan = plan_layers(truth["Z"], layers)
-    z_layers = truth_window_depths(res.cue, np.where(np.isfinite(truth["Z"]), plan.depths_m[plan.index], np.nan),
-                                   s0 * s0)
+    z_layers = truth_window_depths(res.cue, np.where(np.isfinite(truth["Z"]), plan.depths_m[plan.index], np.nan), w)
     pinhole = stokes_dolp(sim_dir, res.binning, blurred=False)
     blurred = stokes_dolp(sim_dir, res.binning, blurred=True)
     return {"refits": {
