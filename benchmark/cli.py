@@ -40,7 +40,7 @@ def bench(suite_name: str, out: Path | None, list_only: bool, jobs: int, force: 
         for r in suite.runs:
             extra = [f"roi={list(r.roi)}" if r.roi else "", f"spp={r.spp}" if r.spp else "",
                      f"{r.variable}={r.x:g}" if r.variable else ""]
-            click.echo(f"  {r.name:<36} benchmark/scenes/{r.scene}.toml {' '.join(e for e in extra if e)}")
+            click.echo(f"  {r.name:<36} scenes/{r.scene}.toml {' '.join(e for e in extra if e)}")
         for g in suite.groups:
             click.echo(f"  group {g.name} ({g.kind}): {', '.join(g.runs)}")
         return

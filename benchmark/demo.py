@@ -28,7 +28,7 @@ OUTPUTS = ("summary.json", "report.md", "metrics.json")
 @click.option("--out", "out", type=click.Path(path_type=Path), default=Path("demo_out"), show_default=True,
               help="Output folder.")
 @click.option("--scene", "scene", default=DEMO_SCENE, show_default=True,
-              help="Scene of benchmark/scenes/ (stem of the .toml file).")
+              help="Scene of scenes/ (stem of the .toml file).")
 @click.option("--force", is_flag=True, help="Overwrite an earlier demo's outputs in --out.")
 def demo(out: Path, scene: str, force: bool) -> None:
     """Simulate, reconstruct and score one built-in scene; print where the figures are and a summary."""
@@ -40,7 +40,7 @@ def demo(out: Path, scene: str, force: bool) -> None:
     from benchmark.runner import BenchOptions, run_one, versions
 
     if not (SCENES_DIR / f"{scene}.toml").is_file():
-        raise InputError(f"no scene benchmark/scenes/{scene}.toml; choose one of "
+        raise InputError(f"no scene scenes/{scene}.toml; choose one of "
                          f"{', '.join(sorted(p.stem for p in SCENES_DIR.glob('*.toml')))}", field="--scene")
     prepare_out_dir(out, list(OUTPUTS), force=force)
     run = Run(name=scene, scene=scene, roi=DEMO_ROI if scene == DEMO_SCENE else None,

@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import fnmatch
 import itertools
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,8 +19,9 @@ from typing import Any
 
 from em3d_core.errors import InputError
 
-#: the shipped scene files (each mirrors a figure of the paper), part of the package
-SCENES_DIR = Path(__file__).with_name("scenes")
+#: the shipped scene files (each mirrors a figure of the paper): the checkout's top-level ``scenes/``,
+#: where users keep and edit them too; ``$EM3D_SCENES_DIR`` points an installed package at a copy
+SCENES_DIR = Path(os.environ.get("EM3D_SCENES_DIR") or Path(__file__).resolve().parents[1] / "scenes")
 SUITES_FILE = Path(__file__).with_name("suites.toml")
 GROUP_KINDS = ("repeatability", "distinct")
 

@@ -1,4 +1,4 @@
-"""Scene files (``*.toml``; the shipped ones in ``benchmark/scenes/``): parsed into validated dataclasses.
+"""Scene files (``*.toml``; the shipped ones in ``scenes/``): parsed into validated dataclasses.
 
 The format is fixed by docs/design.md ("Scene files"). Every problem (an unknown key, a wrong type, a
 missing mesh, a non-positive size, an unknown material) raises :class:`~em3d_core.errors.InputError`

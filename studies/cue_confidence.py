@@ -171,14 +171,14 @@ def cue_window_errors(raw: np.ndarray, camera: Camera, truth: Truth, *, settings
     """The clean, textured windows of one frame, for the paper's cue (``"plain"``) and the pooled one:
     relative error of the raw cue, confidence, truth depth.
 
-    Both cues are the reconstruction's own (one S0 sum, :func:`em3d_core.reconstruct._cue_branch`)
+    Both cues are the reconstruction's own (one S0 sum, :func:`em3d_core.reconstruct.cue.cue_branch`)
     and share their window grid, so the truth of each window is computed once. Windows below the
     camera's ``min_texture_snr`` are left out (they are voids whatever their confidence). Returns, per
     cue, flat arrays ``error``, ``confidence``, ``z_true`` (m).
     """
-    from em3d_core.reconstruct import _cue_branch
+    from em3d_core.reconstruct.cue import cue_branch
 
-    plain, pooled, _ = _cue_branch(raw, camera, pooled=True)
+    plain, pooled, _ = cue_branch(raw, camera, pooled=True)
     z_window, clean = window_truth(truth, plain, max_depth_spread=settings.max_depth_spread)
     out = {}
     for name, cue in (("plain", plain), ("pooled", pooled)):

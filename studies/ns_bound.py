@@ -2,7 +2,7 @@
 
 The improved method fits the surface index n_s of a segment by matching the relief integrated from
 the polarization normals (zenith from Eq. 2 with index n) to the diffraction cue's window depths
-(:func:`em3d_core.reconstruct._relief_index`, :func:`em3d_core.surface_index.fit_relief_index`).
+(:func:`em3d_core.reconstruct.surface_index.relief_index`, :func:`em3d_core.surface_index.fit_relief_index`).
 This module asks how well that can work at best: an ideal sphere, perfect polarization (DoLP of
 Eq. 2 and the azimuth exact at every cell of the solve grid, no PSF blur, no sensor noise), and
 cue windows that are unbiased with independent-per-window noise ``sigma_w`` on their log depth.
@@ -23,14 +23,14 @@ length 17151 px): a sphere of radius R whose nearest point is ``front_m`` away o
 in a centred square sensor window of ``size_px`` (or the full 2448 x 2048 sensor). The working
 grid is the frame binned by 2 (the improved polarimetry's superpixels); the segment is the working
 pixels whose centre ray meets the sphere; the relief's solve grid is ``d`` times coarser (``d`` as
-``_relief_index`` picks it, :data:`em3d_core.reconstruct.RELIEF_MAX_CELLS`), its cells those wholly
+``relief_index`` picks it, :data:`em3d_core.reconstruct.surface_index.RELIEF_MAX_CELLS`), its cells those wholly
 in the segment, eroded by half the DH lobe separation (the PSF-blurred limb band), and the normals
-are ray-traced at the cells' centres (perspective, the pixel rays of ``_solve_grid``). The cue
+are ray-traced at the cells' centres (perspective, the pixel rays of ``solve_grid``). The cue
 windows are those of the cepstrum (96 px every 48 px over the sliding 2x2 sum of the frame) that
-``_relief_index`` takes (``_inside_cells``: at least 90 % of the window on the segment), their
+``relief_index`` takes (``inside_cells``: at least 90 % of the window on the segment), their
 relief modelled with the plain squared-Hann weights
 (:func:`~em3d_core.surface_index.window_average_matrix`, no texture-energy weight), integrated with
-the same grazing weights (:func:`em3d_core.reconstruct._grazing_weights` at the initial index).
+the same grazing weights (:func:`em3d_core.reconstruct.integration.grazing_weights` at the initial index).
 
 The default noise ``sigma_w = 0.0044`` is the simulated cue's per-window spread on the 15 mm sphere
 at 0.52 m, ~2.3 mm (0.44 % of 0.52 m): the robust spread of cue minus truth window depth that
@@ -153,7 +153,7 @@ def trace_sphere(rays: np.ndarray, centre: np.ndarray, radius: float) -> tuple[n
 
 @dataclass
 class SphereCase:
-    """The relief model of one sphere and index, as ``_relief_index`` builds it (see the module docstring).
+    """The relief model of one sphere and index, as ``relief_index`` builds it (see the module docstring).
 
     relief : n -> (K,) relative log depth of the integrated polarization relief at the K windows.
     log_depth : (K,) log of the true depth averaged over each window with the same weights (what an
@@ -181,8 +181,9 @@ def sphere_case(setup: BoundSetup, n_true: float) -> SphereCase:
     Eq. 2 with index ``n_true``, exact azimuth)."""
     from em3d_core.continuity import block_mean
     from em3d_core.depth_cue import DepthCue, window_starts
-    from em3d_core.reconstruct import (RELIEF_MAX_CELLS, _grazing_weights, _grid_rays, _inside_cells,
-                                       _solve_grid)
+    from em3d_core.reconstruct.grid import grid_rays, inside_cells, solve_grid
+    from em3d_core.reconstruct.integration import grazing_weights
+    from em3d_core.reconstruct.surface_index import RELIEF_MAX_CELLS
     from em3d_core.sfp import angles_from_normals, dolp_diffuse, zenith_from_dolp_diffuse
     from em3d_core.surface_index import polarization_relief, window_average_matrix
 
@@ -193,7 +194,7 @@ def sphere_case(setup: BoundSetup, n_true: float) -> SphereCase:
     b = 2                                            # the improved polarimetry's superpixels
     shape = (h // b, w // b)
     centre = np.array([0.0, 0.0, setup.front_m + setup.radius_m])
-    _, _, rays_w = _grid_rays(camera, shape, b)
+    _, _, rays_w = grid_rays(camera, shape, b)
     seg, _, _ = trace_sphere(rays_w, centre, setup.radius_m)
     if not seg.any():
         raise InputError("the sphere is not in the sensor window", field="--radius")
@@ -205,18 +206,18 @@ def sphere_case(setup: BoundSetup, n_true: float) -> SphereCase:
     cue = DepthCue(depth_m=empty, raw_depth_m=empty, confidence=empty, texture_snr=empty, angle_rad=empty,
                    separation_px=empty, centres_v=cv, centres_u=cu, window_px=win, stride_px=stride,
                    threshold=float(cfg.confidence_threshold), pooled=False)
-    gi, gj = np.nonzero(_inside_cells(seg, cue, b))
+    gi, gj = np.nonzero(inside_cells(seg, cue, b))
     if gi.size < 6:
         raise InputError(f"only {gi.size} cue windows lie on the sphere (need 6): a larger radius or a "
                          "closer sphere", field="--radius")
-    # the solve grid, its cells wholly in the segment, the limb band eroded (as _relief_index)
+    # the solve grid, its cells wholly in the segment, the limb band eroded (as relief_index)
     d = max(int(cfg.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / RELIEF_MAX_CELLS))))
     seg_s = block_mean(seg.astype(float), d) > 0.99
     sep = camera.calibration.lobe_separation_px if camera.calibration is not None else 0.0
     core = ndimage.binary_erosion(seg_s, iterations=max(1, int(round(0.5 * sep / (b * d)))))
     if core.sum() >= 16:
         seg_s = core
-    xs, ys, rays_s, f_s = _solve_grid(shape, b, d, camera)
+    xs, ys, rays_s, f_s = solve_grid(shape, b, d, camera)
     seg_s = seg_s[:xs.shape[0], :xs.shape[1]]
     hit_s, z_s, nrm_s = trace_sphere(rays_s, centre, setup.radius_m)
     seg_s &= hit_s
@@ -227,7 +228,7 @@ def sphere_case(setup: BoundSetup, n_true: float) -> SphereCase:
     rv, ru = (cv[gi] - off) / (b * d), (cu[gj] - off) / (b * d)
     avg = window_average_matrix(rv, ru, seg_s.shape, window_px=win, spacing_px=b * d)
     make = polarization_relief(dolp, phi, seg_s, xs, ys, rays_s, f_s, avg,
-                               weights=_grazing_weights(np.cos(zenith_from_dolp_diffuse(dolp, cfg.initial_ns))))
+                               weights=grazing_weights(np.cos(zenith_from_dolp_diffuse(dolp, cfg.initial_ns))))
     # the truth the windows would read: log of the window-averaged depth, the surface extended past
     # the integrated cells by the nearest one (as the relief is)
     _, (iy, ix) = ndimage.distance_transform_edt(~seg_s, return_indices=True)

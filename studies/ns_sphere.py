@@ -1,7 +1,7 @@
 """Study: the improved method's surface index n_s on a simulated diffuse_polarized sphere, end to end.
 
 For each true index (default 1.4, 1.5, 1.6, 1.7, 1.8) a textured ``diffuse_polarized`` sphere
-(``benchmark/scenes/calibration_sphere.toml`` with its radius, position, index, the wall's depth and the
+(``scenes/calibration_sphere.toml`` with its radius, position, index, the wall's depth and the
 simulator's depth layers replaced) is simulated on a sensor window at the true pitch (Mitsuba,
 layered DH-PSF imaging, sensor noise), reconstructed with ``method="improved"``, and the sphere's
 segment (the label holding most of its scored truth pixels) reports its claimed n_s, the relief
@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
 import json
 import time
 from pathlib import Path
@@ -210,16 +209,15 @@ def refit(m: dict[str, Any], *, dolp: np.ndarray | None = None, cue_depth: np.nd
           energy: bool = True) -> tuple[float, float, bool]:
     """The sphere segment's relief fit again (n_s, sigma, determined), with the DoLP map and/or the
     cue's window depths replaced; ``energy`` False: the windows' plain squared-Hann model (no S0^2)."""
-    from em3d_core.reconstruct import HYPOTHESES, _relief_index
+    from em3d_core.reconstruct.surface_index import HYPOTHESES, relief_index
 
     res = m["result"]
     cue = res.cue if cue_depth is None else dataclasses.replace(
         res.cue, depth_m=np.where(res.cue.valid, cue_depth, np.nan))
-    out = _relief_index(m["label"], res.labels, res.maps["dolp"] if dolp is None else dolp, res.maps["phi"],
-                        cue, m["camera"], res.binning, m["camera"].reconstruction, hypotheses=HYPOTHESES[:1],
-                        **({"s0": res.maps["s0"]} if energy and "s0" in inspect.signature(_relief_index).parameters
-                           else {}))
-    return out[0], out[5], out[4]
+    fit = relief_index(m["label"], res.labels, res.maps["dolp"] if dolp is None else dolp, res.maps["phi"],
+                       cue, m["camera"], res.binning, m["camera"].reconstruction, hypotheses=HYPOTHESES[:1],
+                       s0=res.maps["s0"] if energy else None)
+    return fit.n_s, fit.sigma, fit.determined
 
 
 def cue_errors(m: dict[str, Any], z_window: np.ndarray, truth_normals: np.ndarray) -> list[tuple[str, int, float, float]]:
@@ -227,9 +225,9 @@ def cue_errors(m: dict[str, Any], z_window: np.ndarray, truth_normals: np.ndarra
     median error mm, robust spread mm) by the truth zenith at each window centre."""
     res = m["result"]
     cue = res.cue
-    from em3d_core.reconstruct import _inside_cells
+    from em3d_core.reconstruct.grid import inside_cells
 
-    inside = _inside_cells(res.labels == m["label"], cue, res.binning) & cue.valid & np.isfinite(z_window)
+    inside = inside_cells(res.labels == m["label"], cue, res.binning) & cue.valid & np.isfinite(z_window)
     iv = np.clip(np.round(cue.centres_v).astype(int), 0, truth_normals.shape[0] - 1)
     iu = np.clip(np.round(cue.centres_u).astype(int), 0, truth_normals.shape[1] - 1)
     nz = truth_normals[iv[:, None], iu[None, :], 2]

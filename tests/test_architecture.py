@@ -16,6 +16,8 @@ FORBIDDEN_ABOVE = {"em3d_sim": {"benchmark", "studies"}, "benchmark": {"studies"
 #: package files that may reach above their package through ``__file__`` (with the reason)
 REPOSITORY_PATH_ALLOWED = {
     "em3d_sim/dataset/runner.py": "the git commit of the source checkout, recorded as provenance when there is one",
+    "benchmark/suites.py": "the scene files are the checkout's top-level scenes/ (user data, beside the code); "
+                           "$EM3D_SCENES_DIR points an installed package at a copy",
 }
 
 

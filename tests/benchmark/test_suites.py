@@ -17,7 +17,7 @@ def test_suites_cover_every_scene_file():
     names = suite_names()
     assert {"quick", "paper", "full"} <= set(names)
     paper = {r.scene for r in load_suite("paper").runs}
-    assert paper == {p.stem for p in SCENE_FILES}, "the paper suite must hold every scene of benchmark/scenes/"
+    assert paper == {p.stem for p in SCENE_FILES}, "the paper suite must hold every scene of scenes/"
     full = load_suite("full")
     assert full.includes == ("paper",)
     assert {r.name for r in load_suite("paper").runs} <= {r.name for r in full.runs}

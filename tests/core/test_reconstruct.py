@@ -177,8 +177,8 @@ def test_cli_bad_input_is_one_clear_line(files, kind, message):
 # ------------------------------------------------------------------- simulated scenes (em3d_sim)
 #: scene, sensor window (x, y, w, h) at the true pitch: the plane needs a wider window than the
 #: cylinder, its low-texture paper giving a noisier depth cue
-SIM_SCENES = {"tilted_plane": ("benchmark/scenes/tilted_plane.toml", (1032, 832, 384, 384)),
-              "cylinder": ("benchmark/scenes/s13_continuous_cylinder.toml", (1096, 896, 256, 256))}
+SIM_SCENES = {"tilted_plane": ("scenes/tilted_plane.toml", (1032, 832, 384, 384)),
+              "cylinder": ("scenes/s13_continuous_cylinder.toml", (1096, 896, 256, 256))}
 
 
 @pytest.fixture(scope="module")
@@ -328,7 +328,7 @@ def test_simulated_box_ridge_keeps_both_faces_azimuths(tmp_path, psf_stack):
     from em3d_sim.simulate import simulate_scene
 
     root = Path(__file__).resolve().parents[2]
-    simulate_scene(root / "benchmark" / "scenes" / "s18_wood_box.toml", tmp_path / "sim", spp=4, roi=(1128, 512, 1024, 1024),
+    simulate_scene(root / "scenes" / "s18_wood_box.toml", tmp_path / "sim", spp=4, roi=(1128, 512, 1024, 1024),
                    psf_stack=psf_stack, progress=False)
     cam = load_camera(tmp_path / "sim" / "camera.toml")
     res = reconstruct(read_raw(tmp_path / "sim" / "raw.png"), cam, method="improved")

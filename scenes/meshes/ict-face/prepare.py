@@ -6,7 +6,7 @@ triangles, drops unreferenced vertices, closes the eye and mouth openings (trime
 cap on every remaining boundary loop) so the surface is watertight,
 converts centimetres to metres and writes a binary PLY::
 
-    .venv/bin/python benchmark/scenes/meshes/ict-face/prepare.py /work/shared/data/meshes/ict-face/generic_neutral_mesh.obj
+    .venv/bin/python scenes/meshes/ict-face/prepare.py /work/shared/data/meshes/ict-face/generic_neutral_mesh.obj
 
 The mesh keeps the ICT frame (x to the face's left, y up, z out of the face); the scene file turns it
 into the camera frame with ``rotation_deg``.
