@@ -11,7 +11,7 @@ This module is THE estimator: the calibration (``em3d_sim.optics``) and the dept
 (:mod:`em3d_core.depth_cue`) both call :func:`cepstrum_rotation_batch`, so their angles agree.
 
 Conventions: patches are ``[row, col]`` = ``[v, u]``; the angle is measured from +u toward +v, in
-[0, pi), like the AoLP (DESIGN.md).
+[0, pi), like the AoLP (docs/design.md).
 """
 from __future__ import annotations
 

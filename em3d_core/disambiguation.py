@@ -13,7 +13,7 @@ Improvements (method "improved"):
   sin phi_diff)`` smoothed over the segment (:func:`reference_vector`), so that near-frontal pixels
   (tiny, noisy reference) follow their neighbourhood.
 
-Angles follow DESIGN.md and :mod:`em3d_core.sfp` (perspective: about each pixel's ray).
+Angles follow docs/design.md and :mod:`em3d_core.sfp` (perspective: about each pixel's ray).
 """
 from __future__ import annotations
 

@@ -3,7 +3,7 @@
 Pure metric functions on arrays, plus a thin reader of a reconstruction directory (``depth.exr``,
 ``normals.exr``, ``result.json``) and a simulation directory (``truth.exr``, ``meta.json``).
 
-Conventions (DESIGN.md): depth ``Z`` in metres (NaN where the reconstruction has none), normals unit
+Conventions (docs/design.md): depth ``Z`` in metres (NaN where the reconstruction has none), normals unit
 vectors in the OpenCV camera frame pointing toward the camera, arrays ``[row, col]``. The truth's
 ``material`` channel holds the object id (-1 for the background) and ``mask`` the scored pixels.
 Where the reconstruction's grid differs from the truth's, the truth is resampled onto it by area

@@ -3,7 +3,7 @@
 The pipeline (paper, Supplementary Section 5, with the extinction correction added):
 dark offset removed -> demosaicked (bilinear, or Newton polynomial) -> Stokes from the four channels
 -> divided by the partial-polarizer response of ``camera.sensor`` (:func:`stokes.correct_extinction`)
--> DoLP, AoLP. All maps are at full frame resolution, in the DESIGN.md image frame.
+-> DoLP, AoLP. All maps are at full frame resolution, in the docs/design.md image frame.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Shape from polarization: zenith from DoLP (diffuse and specular models), azimuth candidates, normals.
 
-Frames (DESIGN.md): OpenCV camera frame (x right, y down, z forward); normals are unit vectors toward
+Frames (docs/design.md): OpenCV camera frame (x right, y down, z forward); normals are unit vectors toward
 the camera (visible surfaces have ``n_z < 0``); the zenith theta is the angle between the normal and
 the direction to the camera; the azimuth ``phi = atan2(n_y, n_x)`` is measured in the image plane
 from +u toward +v, like the AoLP.

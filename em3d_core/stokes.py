@@ -1,6 +1,6 @@
 """Linear Stokes parameters, DoLP and AoLP, and the forward model of a partial polarizer.
 
-Conventions (DESIGN.md): polarizer angles and the angle of linear polarization (AoLP, phi0) are
+Conventions (docs/design.md): polarizer angles and the angle of linear polarization (AoLP, phi0) are
 measured in the image plane from +u (image right, camera +x) toward +v (image down, camera +y);
 ``S1 = I0 - I90``, ``S2 = I45 - I135``, ``S0 = (I0 + I45 + I90 + I135) / 2``,
 ``DoLP = sqrt(S1^2 + S2^2) / S0``, ``AoLP = atan2(S2, S1) / 2 mod pi``. Stokes arrays carry the

@@ -1,6 +1,6 @@
 """The material library (``em3d_core/materials.toml``) and its mapping onto polarized Mitsuba BSDFs.
 
-Every model maps onto a BSDF that carries the full Mueller matrix (DESIGN.md, "Scene files"):
+Every model maps onto a BSDF that carries the full Mueller matrix (docs/design.md, "Scene files"):
 
 ============================  ========================================================================
 ``diffuse_polarized``         ``pplastic`` with ``specular_reflectance = 0``: a depolarized body

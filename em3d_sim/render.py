@@ -1,6 +1,6 @@
 """Polarized rendering with Mitsuba 3: ideal Stokes images and per-pixel truth.
 
-The integrator is ``stokes(aov(path))`` (DESIGN.md): Stokes outermost, the ``aov`` integrator adding
+The integrator is ``stokes(aov(path))`` (docs/design.md): Stokes outermost, the ``aov`` integrator adding
 the pixel-averaged ``position`` and shading-normal AOVs. Truth depth is the z coordinate of the
 surface (the ``position`` AOV), never Mitsuba's ``depth`` AOV (a ray length from the near clip).
 One extra ray per pixel, through its centre, gives the truth: the object it sees (ids stay integers
@@ -9,7 +9,7 @@ pixel-averaged ``position`` AOV disagrees with its centre ray's is *mixed* (it s
 occlusion boundary or the silhouette) and is left out of the scoring mask.
 
 Stokes frame: Mitsuba expresses the camera's Stokes vector with x toward image-right and y toward
-image-*up*, so its AoLP runs counter-clockwise on the image; DESIGN.md measures from +u toward +v
+image-*up*, so its AoLP runs counter-clockwise on the image; docs/design.md measures from +u toward +v
 (image *down*). Mirroring y flips the sign of S2 and nothing else: :func:`mitsuba_to_design_stokes`,
 applied once here (proved by tests/sim/test_render.py: on a diffuse sphere AoLP = normal azimuth).
 """
@@ -37,7 +37,7 @@ class RenderResult:
 
     Attributes
     ----------
-    stokes : (3, H, W) float32, S0, S1, S2 in radiance units, DESIGN.md frame.
+    stokes : (3, H, W) float32, S0, S1, S2 in radiance units, docs/design.md frame.
     z : (H, W) float64, metres, z of the first visible surface; inf where nothing is hit.
     normals : (H, W, 3) float64, unit shading normals toward the camera (n_z < 0); 0 where no hit.
     object_id : (H, W) int32, object id seen through the pixel centre, -1 for the background.
@@ -56,7 +56,7 @@ class RenderResult:
 
 
 def mitsuba_to_design_stokes(s: np.ndarray) -> np.ndarray:
-    """Stokes (3, ...) in Mitsuba's camera frame (y up) -> DESIGN.md's (y down): S2 -> -S2."""
+    """Stokes (3, ...) in Mitsuba's camera frame (y up) -> docs/design.md's (y down): S2 -> -S2."""
     out = np.array(s, copy=True)
     out[2] = -out[2]
     return out

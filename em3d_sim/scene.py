@@ -1,6 +1,6 @@
 """Scene files (``scenes/*.toml``): parsed into validated dataclasses.
 
-The format is fixed by DESIGN.md ("Scene files"). Every problem (an unknown key, a wrong type, a
+The format is fixed by docs/design.md ("Scene files"). Every problem (an unknown key, a wrong type, a
 missing mesh, a non-positive size, an unknown material) raises :class:`~em3d_core.errors.InputError`
 naming the file and the key, which the command line turns into one line and exit status 2.
 
@@ -8,7 +8,7 @@ Frames and units: metres, OpenCV camera frame (x right, y down, z forward), came
 Rotations ``rotation_deg = [rx, ry, rz]`` turn about the object's centre, first x, then y, then z,
 about the camera-frame axes.
 
-Extensions beyond the DESIGN.md example (all optional, with defaults):
+Extensions beyond the docs/design.md example (all optional, with defaults):
 
 - ``[camera]`` may hold ``sensor``/``optics``/``illumination``/``reconstruction`` sub-tables whose keys
   override the preset's (``camera.toml`` field names): how tests build a small virtual sensor.

@@ -33,7 +33,7 @@ def mean_electrons(stokes: np.ndarray, sensor: Sensor, *, exposure: float) -> np
 
     Parameters
     ----------
-    stokes : (3, H, W) ndarray, S0, S1, S2 at the sensor (radiance unit of the render), DESIGN.md frame.
+    stokes : (3, H, W) ndarray, S0, S1, S2 at the sensor (radiance unit of the render), docs/design.md frame.
     sensor : Sensor (mosaic, polarizer_transmission, extinction_ratio, quantum_efficiency)
     exposure : float, photons per pixel per unit radiance.
     """
@@ -67,7 +67,7 @@ def expose(stokes: np.ndarray, sensor: Sensor, *, exposure: float, rng: np.rando
 
     Parameters
     ----------
-    stokes : (3, H, W) ndarray, S0, S1, S2 (radiance unit of the render), DESIGN.md frame.
+    stokes : (3, H, W) ndarray, S0, S1, S2 (radiance unit of the render), docs/design.md frame.
     sensor : Sensor
     exposure : float, photons per pixel per unit radiance (see :func:`auto_exposure`).
     rng : numpy.random.Generator, the only source of noise.

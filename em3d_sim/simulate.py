@@ -1,6 +1,6 @@
 """One simulated frame end to end: scene -> Mitsuba render -> layered DH-PSF imaging -> sensor -> files.
 
-:func:`simulate_scene` writes, in ``out_dir`` (DESIGN.md "Files")::
+:func:`simulate_scene` writes, in ``out_dir`` (docs/design.md "Files")::
 
     raw.png      the mosaicked frame, uint16 counts (12-bit data)
     camera.toml  the camera (preset + scene overrides), the window in sensor.roi, the DH calibration

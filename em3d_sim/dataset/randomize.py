@@ -6,7 +6,7 @@ many workers made it. Its random stream is ``SeedSequence(cfg.seed, spawn_key=(i
 ``index``-th child that ``SeedSequence(cfg.seed).spawn`` would give), itself split into one stream for
 the scene's layout and one seed for the simulator's noise.
 
-The scene description is a plain dict in the schema of ``scenes/*.toml`` (DESIGN.md, "Scene files"),
+The scene description is a plain dict in the schema of ``scenes/*.toml`` (docs/design.md, "Scene files"),
 which the simulator's scene loader validates; procedural meshes are described by their parameters and
 made (:func:`build_mesh`, deterministic) when the sample is written.
 

@@ -1,6 +1,6 @@
 """Measurements on a double-helix PSF image: the two main lobes, their axis angle, width and contrast.
 
-Angles follow DESIGN.md: the angle of the line through the two lobes, in [0, pi), measured in the
+Angles follow docs/design.md: the angle of the line through the two lobes, in [0, pi), measured in the
 image plane from +u (columns, rightward) toward +v (rows, downward). Positions are (row, col) pixels
 (or samples) of the array given.
 """

@@ -3,7 +3,7 @@ calibration, textured images through it, and analytic Stokes fields mosaicked by
 
 Everything here is independent of the code under test: the PSF is two Gaussians at a known angle,
 the calibration a known ``a - b / z`` law, the polarization Eq. 2 (A's ``dolp_diffuse``) with the
-DESIGN.md conventions (AoLP = azimuth mod pi for diffuse reflection).
+docs/design.md conventions (AoLP = azimuth mod pi for diffuse reflection).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Normals of a depth map, Eq. S21 azimuth choice, family choice (DESIGN.md conventions)."""
+"""Normals of a depth map, Eq. S21 azimuth choice, family choice (docs/design.md conventions)."""
 from __future__ import annotations
 
 import numpy as np

@@ -102,7 +102,7 @@ def test_normals_orthographic_frame(rng):
     np.testing.assert_allclose(np.linalg.norm(nrm, axis=-1), 1)
     assert np.all(nrm[:, 2] < 0)                                     # toward the camera
     np.testing.assert_allclose(np.arccos(-nrm[:, 2]), theta, atol=1e-12)
-    np.testing.assert_allclose(np.arctan2(nrm[:, 1], nrm[:, 0]), phi, atol=1e-12)   # DESIGN.md azimuth
+    np.testing.assert_allclose(np.arctan2(nrm[:, 1], nrm[:, 0]), phi, atol=1e-12)   # docs/design.md azimuth
     t2, p2 = sfp.angles_from_normals(nrm)
     np.testing.assert_allclose(t2, theta, atol=1e-12)
     np.testing.assert_allclose(p2, phi, atol=1e-12)

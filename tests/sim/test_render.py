@@ -57,7 +57,7 @@ def test_diffuse_sphere_dolp_follows_eq2(sphere):
 
 
 def test_aolp_equals_normal_azimuth_in_design_frame(sphere):
-    """Proves the Stokes frame conversion: diffuse AoLP = azimuth of the normal mod pi (DESIGN.md)."""
+    """Proves the Stokes frame conversion: diffuse AoLP = azimuth of the normal mod pi (docs/design.md)."""
     r, cam, _ = sphere
     phi = np.arctan2(r.normals[..., 1], r.normals[..., 0])
     theta = np.arccos(np.clip(np.sum(r.normals * -_rays(cam), -1), -1, 1))
