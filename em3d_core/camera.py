@@ -3,7 +3,7 @@
 Everything the core needs to reconstruct a frame is in one ``camera.toml``; this module maps it onto
 dataclasses, validates it (errors name the file and the field) and writes it back.
 
-Frames and units follow DESIGN.md: metres, radians, OpenCV camera frame (x right, y down, z forward),
+Frames and units follow docs/design.md: metres, radians, OpenCV camera frame (x right, y down, z forward),
 pixel coordinates (u right, v down) on the *full* sensor unless stated otherwise.
 """
 from __future__ import annotations
