@@ -1,11 +1,10 @@
-"""GDOLP / DCD (Eq. S20) and the segmentation helpers."""
+"""GDOLP / DCD (Eq. S20) and the block means (the segmentation helpers: test_segmentation.py)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from em3d_core.continuity import block_mean, dolp_continuity
-from em3d_core.segmentation import depth_clusters, segment, segments_from_mask, watershed_segments
 
 
 def test_block_mean_ignores_invalid_pixels():
@@ -27,39 +26,6 @@ def test_smooth_dolp_is_continuous_and_a_step_is_not(rng):
     c2 = dolp_continuity(step, factor=10)
     assert not c2.continuous and c2.dcd >= 50
     assert c2.discontinuity.any()
-
-
-def test_depth_clusters_split_two_depths():
-    z = np.full((6, 8), 0.8)
-    z[:, 4:] = 0.6
-    z[2, 1] = np.nan
-    lab = depth_clusters(z, rel=0.05)
-    assert lab.max() == 2 and lab[2, 1] == 0
-    assert len(np.unique(lab[:, :4][np.isfinite(z[:, :4])])) == 1 and (lab[:, 4:] != lab[0, 0]).all()
-
-
-def test_watershed_follows_the_edge_between_markers():
-    edges = np.zeros((50, 60))
-    edges[:, 37] = 10.0                                        # a ridge at column 37
-    markers = np.zeros((50, 60), np.int32)
-    markers[20:25, 5:10] = 1
-    markers[20:25, 50:55] = 2
-    lab = watershed_segments(markers, edges, np.ones((50, 60), bool), min_px=10)
-    assert (lab[:, :37] == lab[22, 7]).all() and (lab[:, 38:] == lab[22, 52]).all()
-
-
-def test_segment_and_user_mask():
-    sig = np.ones((40, 40), bool)
-    barrier = np.zeros((40, 40), bool)
-    barrier[:, 20] = True
-    lab = segment(sig, barrier, min_px=50, regrow_px=1)
-    assert lab.max() == 2 and (lab > 0).all()
-    m = np.zeros((40, 40), np.uint8)
-    m[2:10, 2:10] = 255
-    m[20:30, 20:35] = 255
-    assert segments_from_mask(m).max() == 2
-    m[20:30, 20:35] = 128
-    assert segments_from_mask(m).max() == 2
 
 
 @pytest.mark.parametrize("factor", [1, 2, 3, 4, 6, 9])

@@ -1,10 +1,9 @@
-"""n_s fit (Eq. S22) and material identification."""
+"""n_s fit (Eq. S22) and the relief fit of the improved method (material identification: test_material_id.py)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from em3d_core.material_id import identify_material, load_materials
 from em3d_core.sfp import dolp_diffuse
 from em3d_core.surface_index import fit_index_by_relief, fit_surface_index, index_sensitivity
 
@@ -29,14 +28,6 @@ def test_grid_search_resolves_a_thousandth():
 def test_relief_fit_minimizes_a_cost():
     n = fit_index_by_relief(lambda x: (x - 1.613) ** 2, ns_min=1.2, ns_max=2.5)
     assert n == pytest.approx(1.613, abs=1e-3)
-
-
-def test_material_identification():
-    table = load_materials(tolerance=0.03)
-    names = {m.name: m for m in table}
-    assert "ceramic" in names and "unknown" == identify_material(1.0, table)
-    assert identify_material(names["ceramic"].ior + 0.01, table) == "ceramic"
-    assert identify_material(float("nan"), table) == "unknown"
 
 
 # ------------------------------------------------------------- relief fit (improved method's n_s)
