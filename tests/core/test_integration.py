@@ -116,11 +116,40 @@ def test_slope_gradients_of_a_plane():
     assert np.allclose(p, 0.3) and np.allclose(q, -0.2)
 
 
-def test_poisson_right_hand_side_through_the_stored_transpose(rng):
-    """PoissonSystem builds D^T once as CSR: the same right-hand side, bit for bit, as the transpose
-    view's product, hence the same solution (with and without a prior)."""
+def _normal_equations(mask, weights, lam, p, q, prior):
+    """The least-squares problem of :class:`PoissonSystem` written out independently: one row per pair of
+    4-neighbours on the mask, weighed by the smaller pixel weight, with the mean of the two ends' gradient;
+    returns (A, b) of ``A z = b`` on the mask's pixels (row-major)."""
     from scipy import sparse
 
+    h, w = mask.shape
+    idx = -np.ones((h, w), int)
+    idx[mask] = np.arange(mask.sum())
+    rows, cols, vals, wts, g = [], [], [], [], []
+    for v in range(h):
+        for u in range(w):
+            for dv, du, grad in ((0, 1, p), (1, 0, q)):
+                v2, u2 = v + dv, u + du
+                if v2 < h and u2 < w and mask[v, u] and mask[v2, u2]:
+                    r = len(wts)
+                    rows += [r, r]
+                    cols += [idx[v, u], idx[v2, u2]]
+                    vals += [-1.0, 1.0]
+                    wts.append(min(weights[v, u], weights[v2, u2]))
+                    g.append(0.5 * (grad[v, u] + grad[v2, u2]))
+    D = sparse.csr_matrix((vals, (rows, cols)), shape=(len(wts), int(mask.sum())))
+    W = sparse.diags(wts)
+    L = sparse.diags(np.full(int(mask.sum()), lam))
+    b = D.T @ (W @ np.array(g))
+    if lam:
+        b = b + lam * prior[mask]
+    return (D.T @ W @ D + L).tocsr(), b
+
+
+def test_poisson_system_solves_its_normal_equations(rng):
+    """PoissonSystem's solution satisfies the weighted least-squares normal equations built here from
+    the definition (with and without a prior); without one it has zero mean; and ``solve_on_mask``
+    gives ``solve``'s values on the mask bit for bit."""
     from em3d_core.integration import PoissonSystem
 
     h, w = 40, 50
@@ -128,10 +157,12 @@ def test_poisson_right_hand_side_through_the_stored_transpose(rng):
     wts = rng.uniform(0.1, 1.0, (h, w))
     for lam in (0.0, 1e-3):
         system = PoissonSystem(mask, weights=wts, prior_weight=lam)
-        g = rng.normal(size=system._we.size)
-        np.testing.assert_array_equal(system._Dt @ (system._we * g), system._D.T @ (system._we * g))
-        assert isinstance(system._Dt, sparse.csr_matrix)
         p, q = rng.normal(size=(2, h, w))
         prior = rng.normal(size=(h, w)) if lam else None
         z = system.solve(p, q, prior=prior)
         assert np.isfinite(z[mask]).all() and np.isnan(z[~mask]).all()
+        A, b = _normal_equations(mask, wts, lam, p, q, prior)
+        assert np.linalg.norm(A @ z[mask] - b) < 1e-8 * np.linalg.norm(b)
+        if not lam:
+            assert abs(z[mask].mean()) < 1e-12
+            np.testing.assert_array_equal(system.solve_on_mask(p[mask], q[mask]), z[mask])
