@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import re
 import tomllib
 
@@ -160,14 +159,17 @@ def test_procedural_meshes_are_closed_sized_and_deterministic(kind) -> None:
     assert build_mesh(spec).export(file_type="ply") == m.export(file_type="ply")
 
 
-@pytest.mark.skipif(importlib.util.find_spec("em3d_sim.scene") is None, reason="scene loader not present")
 def test_randomized_scenes_pass_the_scene_loader(tmp_path) -> None:
+    """Twelve samples written as scene folders load back as the scenes they describe: every object
+    (shape, size, pose, scoring, material by name or inline index), the written meshes, the camera
+    window, the seed and the lights."""
     import tomli_w
 
     from em3d_sim.dataset.randomize import write_mesh
     from em3d_sim.scene import load_scene
 
     cfg = load_config(seed=5)
+    n_meshes = 0
     for k in range(12):
         s = randomize_sample(cfg, k)
         d = tmp_path / s["id"]
@@ -175,4 +177,25 @@ def test_randomized_scenes_pass_the_scene_loader(tmp_path) -> None:
         for name, spec in s["meshes"].items():
             write_mesh(spec, d / name)
         (d / "scene.toml").write_text(tomli_w.dumps(s["scene"]))
-        load_scene(d / "scene.toml")
+        scene = load_scene(d / "scene.toml")
+        want = s["scene"]
+        assert scene.name == s["id"] and scene.render.seed == s["seed"]
+        assert scene.camera.roi == tuple(want["camera"]["roi"])
+        assert [lt.kind for lt in scene.lights] == [lt["kind"] for lt in want["lights"]]
+        assert len(scene.objects) == len(want["objects"])
+        for obj, o in zip(scene.objects, want["objects"]):
+            assert (obj.name, obj.shape, obj.score) == (o["name"], o["shape"], o["score"])
+            assert obj.position == pytest.approx(o["position"]) and obj.rotation_deg == pytest.approx(o["rotation_deg"])
+            if "radius" in o:
+                assert obj.radius == pytest.approx(o["radius"])
+            if "size" in o:
+                assert obj.size == pytest.approx(o["size"])
+            mat = o["material"]
+            if isinstance(mat, str):
+                assert obj.material.name == mat
+            else:
+                assert obj.material.ior == pytest.approx(mat["ior"]) and obj.material.model == mat["model"]
+            if o["shape"] == "mesh":
+                n_meshes += 1
+                assert obj.path == (d / o["path"]).resolve() and obj.path.stat().st_size > 0
+    assert n_meshes > 0                                             # the mesh branch was exercised
