@@ -73,12 +73,10 @@ def test_sphere_before_a_wall_is_segmented_and_disambiguated(sphere):
     assert np.nanmean(np.abs(res.depth - zt)[inside]) / np.mean(zt[inside]) < 0.005
     seg = next(s for s in res.segments if s.label == sph_label)
     # n_s from the relief fit: on a 15 mm sphere the cue's per-window noise is of the order of the
-    # relief, so the fit may declare the index undetermined -- then it must say so (assumed index,
-    # material unknown) rather than claim a wrong one; a claimed index must be close
-    if seg.n_s_resolved:
-        assert abs(seg.n_s - 1.5) < 0.1
-    else:
-        assert seg.n_s == cam.reconstruction.initial_ns and seg.material == "unknown"
+    # relief, so the fit's uncertainty (~0.3) is far above ns_max_sigma (0.015): the index is declared
+    # undetermined (assumed index, material unknown) rather than claimed
+    assert not seg.n_s_resolved and seg.n_s_sigma > cam.reconstruction.ns_max_sigma
+    assert seg.n_s == cam.reconstruction.initial_ns and seg.material == "unknown"
 
 
 def test_small_sphere_index_is_flagged_undetermined_not_wrong(sphere):
