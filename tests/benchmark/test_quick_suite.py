@@ -1,6 +1,7 @@
 """The quick suite end to end (simulation, every method, scores) must pass its gates: it gates CI.
 
-Budget: <= 5 minutes on 2 cores with a cold simulation cache (the PSF stack build included).
+Budget: <= 5 minutes on 2 cores with a cold simulation cache (the PSF stack build included); with two
+jobs and no figures about 1 minute.
 """
 from __future__ import annotations
 
@@ -26,7 +27,9 @@ def test_quick_suite_passes_its_gates(tmp_path):
     assert {f"groups/{g.name}" for g in suite.groups} <= gated
 
     out = tmp_path / "quick"
-    res = CliRunner().invoke(main, ["bench", "--suite", "quick", "--out", str(out)])
+    # two job processes (the runs are independent; the gate values are those of one job, value for
+    # value) and no figures (tests/benchmark/test_report.py draws them): ~3x faster on 2 cores
+    res = CliRunner().invoke(main, ["bench", "--suite", "quick", "--out", str(out), "--jobs", "2", "--no-figures"])
     summary = json.loads((out / "summary.json").read_text())
     failed = [f"{g['gate']} (value {g['value']})" for g in summary["gates"] if not g["passed"]]
     assert not summary["errors"], summary["errors"]
@@ -35,6 +38,5 @@ def test_quick_suite_passes_its_gates(tmp_path):
     methods = {"dh_raw", "dh_completed", "sfp_only", "em3d_paper", "em3d_improved"}
     for run in summary["runs"]:
         assert set(run["methods"]) == methods
-        assert (out / "scenes" / run["name"] / "depth.png").is_file()
     report = (out / "report.md").read_text()
     assert "The paper's numbers beside ours" in report and "fig3c_glass_beaker" in report
