@@ -82,6 +82,25 @@ def _sample_bytes(root: Path) -> dict[str, dict[str, bytes]]:
     return out
 
 
+def test_a_generated_sample_is_remade_from_its_scene_file(tmp_path: Path, psf_stack) -> None:
+    """The quick stand-in for the slow test below (its steps 4 and 5, on one sample and one worker):
+    the real simulator through the dataset engine makes a complete, verified sample whose scene.toml
+    alone reproduces it, byte for byte, with ``simulate_scene``."""
+    from em3d_sim.dataset.config import config_from_dict
+    from em3d_sim.simulate import simulate_scene
+
+    cfg = config_from_dict({"n": 1, "seed": 21, "camera": {"window_px": [32, 32], "spp": 1},
+                            "objects": {"count": [1, 2]}})
+    res = generate(cfg, tmp_path / "ds", workers=1, progress=False)
+    assert (res.done, res.failed) == (1, []) and verify_dataset(tmp_path / "ds").ok
+    sample = tmp_path / "ds" / "samples" / "sample_000000"
+    assert json.loads((sample / "meta.json").read_text())["settings"]["threads"] == 1
+    simulate_scene(sample / "scene.toml", tmp_path / "again", progress=False, threads=1)
+    for name in ("raw.png", "truth.exr", "stokes.exr", "camera.toml"):
+        assert (tmp_path / "again" / name).read_bytes() == (sample / name).read_bytes(), name
+
+
+@pytest.mark.slow
 def test_generate_interrupted_killed_and_rerun_equals_a_one_worker_run(tmp_path: Path, psf_stack) -> None:
     """(``psf_stack``: the shared session fixture, so the PSF cache is built once for all tests.)"""
     cfg_path = tmp_path / "cfg.toml"

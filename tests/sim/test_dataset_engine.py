@@ -13,7 +13,9 @@ import json
 import os
 import shutil
 import signal
+import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -238,3 +240,81 @@ def test_a_second_client_on_the_same_folder_is_refused(tmp_path: Path) -> None:
     with _exclusive(tmp_path / "ds"):
         with pytest.raises(InputError, match="another"):
             generate(config_from_dict({"n": 1}), tmp_path / "ds", sample_fn=fake_sample, progress=False)
+
+
+_INTERRUPTIBLE = """
+import functools, sys, time
+sys.path.insert(0, {here!r})
+from em3d_core.cli import main
+from em3d_sim.dataset.config import config_from_dict
+from em3d_sim.dataset.runner import generate
+from test_dataset_engine import fake_sample
+
+def slow_sample(*args, **kw):
+    out = fake_sample(*args, **kw)
+    time.sleep(0.5)
+    return out
+
+@main.command("gen")
+def gen():
+    generate(config_from_dict({cfg!r}), {out!r}, workers=2, sample_fn=slow_sample, progress=False)
+
+sys.exit(main(["gen"]))
+"""
+
+
+def _interruptible(out: Path) -> subprocess.Popen:
+    """``em3d gen``: the dataset engine on 2 Dask workers through the em3d command line, with a slow
+    stand-in simulator, in its own session (process group)."""
+    code = _INTERRUPTIBLE.format(here=str(Path(__file__).parent), out=str(out),
+                                 cfg={"n": 6, "seed": 4, "camera": {"window_px": [16, 12], "spp": 1}})
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
+
+
+def _records_reach(proc: subprocess.Popen, out: Path, count: int, timeout_s: float = 120.0) -> int:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        n = len(list(Manifest(out).lines()))
+        if n >= count:
+            return n
+        if proc.poll() is not None:
+            pytest.fail(f"generate ended (status {proc.returncode}) before it was stopped:\n{proc.stdout.read()}")
+        time.sleep(0.05)
+    pytest.fail("no samples finished in time")
+
+
+def _session_gone(pgid: int, timeout_s: float = 30.0) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.1)
+    os.killpg(pgid, signal.SIGKILL)   # leave no workers behind, then fail
+    return False
+
+
+def test_interrupted_and_killed_clients_leave_complete_samples_and_no_workers(tmp_path: Path) -> None:
+    """The quick stand-in for tests/sim/test_dataset_e2e.py's slow test (its steps 1 and 2, with the
+    stand-in simulator): Ctrl-C (SIGINT) stops `em3d` with status 130 and one line, SIGKILL of the client
+    takes its Dask workers with it, and every recorded sample is complete and intact."""
+    out = tmp_path / "ds"
+    proc = _interruptible(out)
+    _records_reach(proc, out, 1)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 130
+    assert "em3d: interrupted" in proc.stdout.read()
+    assert _session_gone(proc.pid)
+
+    proc = _interruptible(out)
+    _records_reach(proc, out, len(list(Manifest(out).lines())) + 1)
+    proc.kill()
+    proc.wait(timeout=30)
+    assert _session_gone(proc.pid), "Dask workers outlived the killed client"
+    records = Manifest(out).records()
+    assert 1 <= len(records) < 6
+    for sid, rec in records.items():
+        assert rec["status"] == "done" and folder_checksums(out / "samples" / sid) == rec["files"]
+    assert not verify_dataset(out).ok                               # the rest is missing (a rerun: the tests above)
