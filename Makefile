@@ -1,4 +1,5 @@
-# EM3D: `make demo` runs the built-in demo, `make test` the tests; both set everything up first.
+# EM3D: `make demo` runs the built-in demo, `make test` the tests (all but those marked slow; the quick
+# benchmark suite, CI's accuracy gate, is among them), `make test-all` every test; all set everything up first.
 SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
@@ -6,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 OUT ?= demo_out
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test test-all bench clean
 
 setup: $(STAMP)
 
@@ -29,6 +30,9 @@ demo: setup
 	$(VENV)/bin/em3d demo --out $(OUT) --force
 
 test: setup
+	$(PY) -m pytest -q -m "not slow"
+
+test-all: setup
 	$(PY) -m pytest -q
 
 bench: setup
