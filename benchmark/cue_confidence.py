@@ -282,17 +282,16 @@ def select_runs(suite_name: str, patterns: tuple[str, ...]) -> list:
 def run_study(suite_name: str, runs: list, out: Path, *, settings: StudySettings,
               progress: bool = True) -> dict[str, Any]:
     """Simulate (cached) ``runs`` of the suite, measure both cues, write the JSON and the figure."""
-    from tqdm import tqdm
-
     from em3d_core.camera import load_camera
     from em3d_core.io import read_raw, write_json
     from em3d_core.metrics import load_truth
+    from em3d_core.progress import progress_bar
 
     from benchmark.cache import default_cache_dir
     from benchmark.runner import simulate_cached, versions
     windows: dict[str, list[dict[str, np.ndarray]]] = {"plain": [], "pooled": []}
     run_rows, threshold = [], None
-    for run in tqdm(runs, desc=f"cue study {suite_name}", unit="run", disable=not progress):
+    for run in progress_bar(runs, desc=f"cue study {suite_name}", unit="run", progress=progress):
         sim_dir, cached, _, key = simulate_cached(run, default_cache_dir())
         raw, camera, truth = read_raw(sim_dir / "raw.png"), load_camera(sim_dir / "camera.toml"), load_truth(sim_dir)
         if threshold is None:

@@ -202,7 +202,7 @@ def run_suite(suite: Suite, opts: BenchOptions, *, progress: bool = True,
     summary : dict with ``runs`` (one row per run: every metric per method, times, DCD, figures),
         ``groups``, ``gates`` (each verdict), ``passed``, ``versions`` and timings.
     """
-    from tqdm import tqdm
+    from em3d_core.progress import progress_bar
 
     from benchmark.figures import sweep_figure
     from benchmark.report import write_report
@@ -210,8 +210,8 @@ def run_suite(suite: Suite, opts: BenchOptions, *, progress: bool = True,
     t0 = time.perf_counter()
     opts.out_dir.mkdir(parents=True, exist_ok=True)
     rows: dict[str, dict[str, Any]] = {}
-    bar = tqdm(total=len(suite.runs), desc=f"bench {suite.name}", unit="run", disable=not progress,
-               file=sys.stderr)
+    bar = progress_bar(total=len(suite.runs), desc=f"bench {suite.name}", unit="run", progress=progress,
+                       file=sys.stderr)
     if opts.jobs <= 1:
         for run in suite.runs:
             bar.set_postfix_str(run.name)

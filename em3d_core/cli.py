@@ -3,13 +3,15 @@
 Core subcommands live in :mod:`em3d_core.commands`; ``em3d_sim`` and ``benchmark`` add theirs through
 the ``em3d.commands`` entry-point group, so a core-only install still works and the core imports
 neither. Bad input (:class:`~em3d_core.errors.InputError`) becomes one line on stderr and exit status 2.
+
+Every subcommand is imported only when it runs (or when ``--help`` lists them): ``em3d reconstruct``
+loads its own module and never the entry points of the plugins (em3d_sim, Mitsuba, benchmark, dask).
 """
 from __future__ import annotations
 
 import importlib
 import importlib.util
 import sys
-from importlib.metadata import entry_points
 
 import click
 
@@ -23,10 +25,13 @@ class _Em3dGroup(click.Group):
     """Click group that loads plugin subcommands lazily and maps bad input to exit status 2."""
 
     def _plugins(self) -> dict[str, object]:
+        from importlib.metadata import entry_points
+
         return {ep.name: ep for ep in entry_points(group="em3d.commands")}
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         names = set(super().list_commands(ctx))
+        names.update(_core_commands())
         names.update(self._plugins())
         return sorted(names)
 
@@ -34,6 +39,8 @@ class _Em3dGroup(click.Group):
         cmd = super().get_command(ctx, name)
         if cmd is not None:
             return cmd
+        if name in _core_commands():
+            return getattr(importlib.import_module(f"em3d_core.commands.{name}"), name)
         ep = self._plugins().get(name)
         if ep is None:
             return None
@@ -70,9 +77,9 @@ def main() -> None:
     """
 
 
-for _name in CORE_COMMANDS:
-    if importlib.util.find_spec(f"em3d_core.commands.{_name}") is not None:
-        main.add_command(getattr(importlib.import_module(f"em3d_core.commands.{_name}"), _name))
+def _core_commands() -> tuple[str, ...]:
+    """The names of :data:`CORE_COMMANDS` whose module is present (found, not imported)."""
+    return tuple(n for n in CORE_COMMANDS if importlib.util.find_spec(f"em3d_core.commands.{n}") is not None)
 
 
 if __name__ == "__main__":  # pragma: no cover

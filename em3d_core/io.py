@@ -7,7 +7,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
@@ -26,9 +25,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    tmp_path = _new_file_beside(path)
     try:
         yield tmp_path
         os.replace(tmp_path, path)
@@ -36,6 +33,22 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
         raise
+
+
+def _new_file_beside(path: Path) -> Path:
+    """Create an empty, uniquely named ``.<stem>.<random>.tmp<suffix>`` beside ``path`` and return it.
+
+    Created with mode 0666 less the process's umask (0644 under the usual 022), like any file the
+    user makes, and so kept by the rename; ``tempfile.mkstemp`` would make it 0600.
+    """
+    for _ in range(100):
+        tmp = path.parent / f".{path.stem}.{os.urandom(6).hex()}.tmp{path.suffix}"
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        except FileExistsError:
+            continue
+        return tmp
+    raise FileExistsError(f"no free temporary name beside {path}")  # pragma: no cover
 
 
 def prepare_out_dir(out: str | Path, names: list[str], *, force: bool) -> Path:
@@ -115,13 +128,11 @@ def read_raw(path: str | Path) -> np.ndarray:
     InputError
         Missing file, unreadable image, colour image, float data with NaN, odd width or height.
     """
-    import imageio.v3 as iio
-
     path = Path(path)
     if not path.is_file():
         raise InputError("no such file", path=path)
     try:
-        img = np.load(path) if path.suffix == ".npy" else iio.imread(path)
+        img = np.load(path) if path.suffix == ".npy" else read_image(path)
     except Exception as exc:  # imageio raises many types; the user needs one line
         raise InputError(f"cannot read image ({type(exc).__name__}: {exc})", path=path) from None
     img = np.asarray(img)
@@ -144,6 +155,29 @@ def read_raw(path: str | Path) -> np.ndarray:
     return img
 
 
+#: Pillow modes read by Pillow directly: single-channel 16-bit (native order) and 8-bit greyscale
+_PILLOW_DIRECT_MODES = ("I;16", "L")
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """The pixels of an image file as imageio's ``imread`` returns them, for any format it reads.
+
+    Single-image greyscale PNGs of 16 or 8 bits (the raw frames) are decoded by Pillow directly:
+    the same array, without imageio's plugin search and its ~0.1 s import; the decode itself releases
+    the GIL, so another thread can import or compute meanwhile. Everything else goes through imageio.
+    """
+    from PIL import Image
+
+    path = Path(path)
+    if path.suffix.lower() == ".png":
+        with Image.open(path) as im:
+            if im.format == "PNG" and im.mode in _PILLOW_DIRECT_MODES and getattr(im, "n_frames", 1) == 1:
+                return np.asarray(im)
+    import imageio.v3 as iio
+
+    return iio.imread(path)
+
+
 def write_raw_png(path: str | Path, raw: np.ndarray) -> None:
     """Write ``raw`` (uint16 counts) as a 16-bit greyscale PNG, atomically and deterministically."""
     import imageio.v3 as iio
@@ -155,13 +189,24 @@ def write_raw_png(path: str | Path, raw: np.ndarray) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ EXR
-def write_exr(path: str | Path, channels: Mapping[str, np.ndarray], *,
-              attributes: Mapping[str, str] | None = None) -> None:
-    """Write float32 channels (each (H, W)) to a ZIP-compressed scanline EXR, atomically.
+#: lossless EXR compressions every OpenEXR reader (1.x onwards) knows: name -> OpenEXR's constant
+EXR_COMPRESSIONS = {"none": "NO_COMPRESSION", "rle": "RLE_COMPRESSION", "zips": "ZIPS_COMPRESSION",
+                    "zip": "ZIP_COMPRESSION", "piz": "PIZ_COMPRESSION"}
 
+
+def write_exr(path: str | Path, channels: Mapping[str, np.ndarray], *,
+              attributes: Mapping[str, str] | None = None, compression: str = "zip") -> None:
+    """Write float32 channels (each (H, W)) to a scanline EXR, atomically.
+
+    ``compression`` is one of :data:`EXR_COMPRESSIONS`, all lossless (the float32 bits read back
+    unchanged). "zip" (the default) makes files ~40 % smaller; "none" writes ~10x faster (~0.05 s
+    instead of ~0.6 s for a 1.25 Mpx, 6-channel pair on the project's machines).
     ``attributes`` become string header attributes (e.g. the JSON of the settings that made the file).
     """
     import OpenEXR
+
+    if compression not in EXR_COMPRESSIONS:
+        raise ValueError(f"compression must be one of {', '.join(EXR_COMPRESSIONS)}, got {compression!r}")
 
     chans = {}
     shape = None
@@ -173,7 +218,8 @@ def write_exr(path: str | Path, channels: Mapping[str, np.ndarray], *,
             raise ValueError(f"channel {name!r} has shape {a.shape}, others {shape}")
         shape = a.shape
         chans[name] = a
-    header: dict[str, Any] = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    header: dict[str, Any] = {"compression": getattr(OpenEXR, EXR_COMPRESSIONS[compression]),
+                              "type": OpenEXR.scanlineimage}
     for k, v in (attributes or {}).items():
         header[k] = str(v)
     with atomic_path(path) as tmp:

@@ -7,7 +7,7 @@ import numpy as np
 
 from em3d_core.io import atomic_path
 
-__all__ = ["depth_to_points", "write_ply"]
+__all__ = ["depth_to_points", "ply_header", "write_ply"]
 
 
 def depth_to_points(depth: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -20,25 +20,36 @@ def depth_to_points(depth: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np
     return np.stack([x[ok] * z, y[ok] * z, z], axis=1), ok
 
 
+#: PLY property names of the vertex columns, with and without normals
+_COLUMNS = ("x", "y", "z")
+_NORMAL_COLUMNS = ("nx", "ny", "nz")
+
+
+def ply_header(n: int, *, normals: bool, comment: str = "") -> bytes:
+    """The ASCII header of a binary little-endian PLY of ``n`` float32 vertices [with normals]."""
+    lines = ["ply", "format binary_little_endian 1.0"]
+    if comment:
+        lines += [f"comment {line}" for line in comment.splitlines()]
+    lines.append(f"element vertex {n}")
+    lines += [f"property float {name}" for name in _COLUMNS + (_NORMAL_COLUMNS if normals else ())]
+    lines.append("end_header")
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
 def write_ply(path: str | Path, points: np.ndarray, *, normals: np.ndarray | None = None,
               comment: str = "") -> None:
-    """Write ``points`` (N, 3) [and ``normals`` (N, 3)] as float32 binary PLY, atomically."""
-    pts = np.ascontiguousarray(points, dtype="<f4")
-    cols = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    """Write ``points`` (N, 3) [and ``normals`` (N, 3)] as float32 binary PLY, atomically.
+
+    The body is one (N, 3 or 6) little-endian float32 array (a vertex per row, x y z [nx ny nz]),
+    written with one call.
+    """
+    points = np.asarray(points)
+    cols = 3 if normals is None else 6
+    body = np.empty((points.shape[0], cols), dtype="<f4")
+    body[:, :3] = points
     if normals is not None:
-        cols += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
-    rec = np.empty(pts.shape[0], dtype=cols)
-    rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
-    if normals is not None:
-        nrm = np.asarray(normals, dtype="<f4")
-        rec["nx"], rec["ny"], rec["nz"] = nrm[:, 0], nrm[:, 1], nrm[:, 2]
-    header = ["ply", "format binary_little_endian 1.0"]
-    if comment:
-        header += [f"comment {line}" for line in comment.splitlines()]
-    header.append(f"element vertex {pts.shape[0]}")
-    header += [f"property float {name}" for name, _ in cols]
-    header.append("end_header")
+        body[:, 3:] = normals
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
-            fh.write(("\n".join(header) + "\n").encode("ascii"))
-            fh.write(rec.tobytes())
+            fh.write(ply_header(points.shape[0], normals=normals is not None, comment=comment))
+            fh.write(memoryview(body).cast("B"))

@@ -1,15 +1,24 @@
-"""Figures of the reconstruction stages, like the paper's Fig. S12 (matplotlib, Agg backend)."""
+"""Figures of the reconstruction stages, like the paper's Fig. S12 (matplotlib, Agg canvas).
+
+Each map is drawn from a regular subsample of its grid (every ``step``-th pixel, at most
+:data:`MAX_SIDE_PX` on the long side): a figure panel is ~300 px wide, so the full 2448 x 2048 grid
+would only be resampled away, and subsampling keeps segment labels and cyclic angles exact where
+averaging would blend them. The colour limits (1st and 99th percentiles of the finite values) are
+taken on the same subsample. All figures share one style (:data:`STYLE`) and are drawn on
+``matplotlib.figure.Figure`` with the Agg canvas, without pyplot: no global figure state, no GUI backend.
+"""
 from __future__ import annotations
 
+import math
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 if TYPE_CHECKING:
     from em3d_core.reconstruct import ReconstructionResult
 
-__all__ = ["save_stage_figures", "FIGURES"]
+__all__ = ["save_stage_figures", "FIGURES", "MAX_SIDE_PX", "STYLE", "subsample"]
 
 #: file name -> (title, [(map key, label, colour map)])
 FIGURES = {
@@ -25,14 +34,89 @@ FIGURES = {
     "7_final_depth.png": ("Final absolute depth (Fig. S12i)", [("depth", "depth (m)", "turbo")]),
 }
 
+#: the long side of the subsample a map is drawn from (pixels)
+MAX_SIDE_PX = 512
+#: one style for every stage figure (matplotlib rc parameters)
+STYLE: dict[str, Any] = {
+    "font.size": 8,
+    "axes.titlesize": 9,
+    "figure.titlesize": 10,
+    "image.interpolation": "nearest",
+    "image.origin": "upper",
+    "savefig.dpi": 90,
+}
+#: inches per panel (width) and of the figure (height); the panels' layout, in figure fractions
+PANEL_W_IN, FIG_H_IN = 4.2, 3.6
+_LEFT, _RIGHT, _BOTTOM, _TOP, _WSPACE = 0.02, 0.94, 0.03, 0.84, 0.25
+
+
+def subsample(a: np.ndarray, max_side: int = MAX_SIDE_PX) -> np.ndarray:
+    """Every ``step``-th row and column of ``a`` (step = ceil(long side / max_side)), as float."""
+    a = np.asarray(a)
+    step = max(1, math.ceil(max(a.shape[:2]) / max_side))
+    return np.asarray(a[::step, ::step], dtype=float)
+
+
+def _limits(key: str, a: np.ndarray) -> tuple[float, float]:
+    """Colour limits of map ``key``: 1st and 99th percentiles of the finite values (GDOLP symmetric)."""
+    finite = a[np.isfinite(a)]
+    vmin, vmax = (float(v) for v in np.percentile(finite, [1, 99])) if finite.size else (0.0, 1.0)
+    if key == "gdolp":
+        lim = max(abs(vmin), abs(vmax), 0.15)
+        vmin, vmax = -lim, lim
+    return vmin, (vmax if vmax > vmin else vmin + 1e-9)
+
+
+def _suptitle(name: str, title: str, result: "ReconstructionResult") -> str:
+    if name == "4_continuity.png":
+        return title + f"  DCD = {result.dcd} ({'continuous' if result.continuous else 'discontinuous'})"
+    if name == "6_corrected_normals.png" and result.segments:
+        return title + "  " + ", ".join(f"n_s[{s.label}] = {s.n_s:.3f} ({s.material})" for s in result.segments)
+    return title
+
+
+class _Layout:
+    """A figure of ``n`` image panels with their colour bars, drawn again for every stage of ``n`` panels.
+
+    Building axes and colour bars is most of matplotlib's time for a small figure; the stages share
+    two layouts (one and two panels), whose images, colour maps, limits and titles change per stage.
+    """
+
+    def __init__(self, n: int) -> None:
+        from matplotlib.figure import Figure
+
+        self.fig = Figure(figsize=(PANEL_W_IN * n, FIG_H_IN))
+        axes = self.fig.subplots(1, n, squeeze=False,
+                                 gridspec_kw={"left": _LEFT, "right": _RIGHT, "bottom": _BOTTOM, "top": _TOP,
+                                              "wspace": _WSPACE})[0]
+        self.panels = []
+        for ax in axes:
+            im = ax.imshow(np.zeros((2, 2)))
+            ax.xaxis.set_visible(False)     # a frame (the spines), no ticks
+            ax.yaxis.set_visible(False)
+            self.panels.append((ax, im, self.fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)))
+
+    def draw(self, images: list[tuple[np.ndarray, str, str, tuple[float, float]]], suptitle: str, path: Path) -> None:
+        """Draw ``images`` ((map, label, colour map, (vmin, vmax)) per panel) under ``suptitle`` into ``path``."""
+        from em3d_core.io import atomic_path
+
+        for (ax, im, cbar), (a, label, cmap, (vmin, vmax)) in zip(self.panels, images):
+            h, w = a.shape
+            with im.callbacks.blocked():         # the colour bar is redrawn once, below
+                im.set_data(a)
+                im.set_extent((-0.5, w - 0.5, h - 0.5, -0.5))
+                im.set_cmap(cmap)
+                im.set_clim(vmin, vmax)
+            cbar.update_normal(im)
+            ax.set_title(label)
+        self.fig.suptitle(suptitle)
+        with atomic_path(path) as tmp:
+            self.fig.savefig(tmp, format="png", metadata={"Software": None}, pil_kwargs={"compress_level": 1})
+
 
 def save_stage_figures(result: "ReconstructionResult", out_dir: str | Path) -> list[Path]:
-    """Write one PNG per stage into ``out_dir``; returns the paths."""
+    """Write one PNG per stage of :data:`FIGURES` into ``out_dir``; returns the paths."""
     import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from em3d_core.io import atomic_path
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -40,31 +124,14 @@ def save_stage_figures(result: "ReconstructionResult", out_dir: str | Path) -> l
     maps["depth"] = result.depth
     maps["labels"] = np.where(result.labels > 0, result.labels, np.nan)
     written = []
-    for name, (title, panels) in FIGURES.items():
-        fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
-        for ax, (key, label, cmap) in zip(axes[0], panels):
-            a = np.asarray(maps.get(key, np.full((2, 2), np.nan)), dtype=float)
-            finite = a[np.isfinite(a)]
-            vmin, vmax = (np.percentile(finite, [1, 99]) if finite.size else (0, 1))
-            if key == "gdolp":
-                lim = max(abs(vmin), abs(vmax), 0.15)
-                vmin, vmax = -lim, lim
-            im = ax.imshow(a, cmap=cmap, vmin=vmin, vmax=vmax if vmax > vmin else vmin + 1e-9,
-                           interpolation="nearest")
-            ax.set_title(label, fontsize=9)
-            ax.set_xticks([])
-            ax.set_yticks([])
-            fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
-        extra = ""
-        if name == "4_continuity.png":
-            extra = f"  DCD = {result.dcd} ({'continuous' if result.continuous else 'discontinuous'})"
-        if name == "6_corrected_normals.png" and result.segments:
-            extra = "  " + ", ".join(f"n_s[{s.label}] = {s.n_s:.3f} ({s.material})" for s in result.segments)
-        fig.suptitle(title + extra, fontsize=10)
-        fig.tight_layout()
-        path = out / name
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=90, format="png")
-        plt.close(fig)
-        written.append(path)
+    with matplotlib.rc_context(STYLE):
+        layouts: dict[int, _Layout] = {}
+        for name, (title, panels) in FIGURES.items():
+            images = []
+            for key, label, cmap in panels:
+                a = subsample(maps[key]) if key in maps else np.full((2, 2), np.nan)
+                images.append((a, label, cmap, _limits(key, a)))
+            layout = layouts.get(len(panels)) or layouts.setdefault(len(panels), _Layout(len(panels)))
+            layout.draw(images, _suptitle(name, title, result), out / name)
+            written.append(out / name)
     return written

@@ -760,8 +760,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     timings: dict[str, float] = {}
     bar = None
     if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=len(STAGES), desc="reconstruct", unit="stage")
+        from em3d_core.progress import progress_bar
+        bar = progress_bar(total=len(STAGES), desc="reconstruct", unit="stage")
     t_start = time.perf_counter()
     clock = [t_start]
 
@@ -1585,32 +1585,42 @@ def save_result(result: ReconstructionResult, out_dir, *, force: bool = False, f
     """Write ``depth.exr`` (Z, confidence, segment), ``normals.exr``, ``result.json``,
     ``pointcloud.ply`` and the stage figures (``figures/``) into ``out_dir``.
 
+    The EXR files are uncompressed (lossless, like any EXR compression; ~10x faster to write than
+    ZIP). They and the point cloud are written on a second thread while the figures are drawn.
     Refuses to overwrite existing outputs unless ``force``. Returns the ``result.json`` content.
     """
     import json
+    from concurrent.futures import ThreadPoolExecutor
 
     from em3d_core.io import prepare_out_dir, write_exr, write_json
     from em3d_core.pointcloud import depth_to_points, write_ply
 
+    if result.camera is None:
+        raise ValueError("result.camera is needed to place the points (set by reconstruct)")
     out = prepare_out_dir(out_dir, list(OUTPUT_FILES), force=force)
     summary = result.summary()
     if extra:
         summary.update(extra)
     attrs = {"em3d_settings": json.dumps(summary["settings"], sort_keys=True), "em3d_method": result.method,
              "em3d_binning": str(result.binning)}
-    write_exr(out / "depth.exr", {"Z": result.depth, "confidence": result.confidence,
-                                  "segment": result.labels.astype(np.float32)}, attributes=attrs)
-    n = result.normals
-    write_exr(out / "normals.exr", {"N.X": n[..., 0], "N.Y": n[..., 1], "N.Z": n[..., 2]}, attributes=attrs)
-    if result.camera is None:
-        raise ValueError("result.camera is needed to place the points (set by reconstruct)")
-    x, y, _ = _grid_rays(result.camera, result.depth.shape, result.binning)
-    pts, ok = depth_to_points(result.depth, x, y)
-    nrm = np.nan_to_num(n[ok], nan=0.0)
-    write_ply(out / "pointcloud.ply", pts, normals=nrm,
-              comment=f"em3d reconstruct, method {result.method}, camera frame (OpenCV), metres")
-    if figures:
-        from em3d_core.recon_figures import save_stage_figures
-        summary["figures"] = [str(p.relative_to(out)) for p in save_stage_figures(result, out / "figures")]
+
+    def write_maps() -> None:
+        write_exr(out / "depth.exr", {"Z": result.depth, "confidence": result.confidence,
+                                      "segment": result.labels.astype(np.float32)},
+                  attributes=attrs, compression="none")
+        n = result.normals
+        write_exr(out / "normals.exr", {"N.X": n[..., 0], "N.Y": n[..., 1], "N.Z": n[..., 2]},
+                  attributes=attrs, compression="none")
+        x, y, _ = _grid_rays(result.camera, result.depth.shape, result.binning)
+        pts, ok = depth_to_points(result.depth, x, y)
+        write_ply(out / "pointcloud.ply", pts, normals=np.nan_to_num(n[ok], nan=0.0),
+                  comment=f"em3d reconstruct, method {result.method}, camera frame (OpenCV), metres")
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        maps_written = pool.submit(write_maps)
+        if figures:
+            from em3d_core.recon_figures import save_stage_figures
+            summary["figures"] = [str(p.relative_to(out)) for p in save_stage_figures(result, out / "figures")]
+        maps_written.result()
     write_json(out / "result.json", summary)
     return summary

@@ -110,7 +110,7 @@ def simulate_scene(scene: str | Path | Scene, out_dir: str | Path, *, seed: int 
     -------
     dict, the contents of ``meta.json``.
     """
-    from tqdm import tqdm
+    from em3d_core.progress import progress_bar
 
     t_start = time.perf_counter()
     sc = scene if isinstance(scene, Scene) else load_scene(scene)
@@ -128,7 +128,7 @@ def simulate_scene(scene: str | Path | Scene, out_dir: str | Path, *, seed: int 
         raise InputError(f"must be positive, got {spp}", field="--spp")
     out = prepare_out_dir(out_dir, OUTPUT_NAMES, force=force)
 
-    bar = tqdm(total=5, desc=f"simulate {sc.name}", disable=not progress, leave=False)
+    bar = progress_bar(total=5, desc=f"simulate {sc.name}", progress=progress, leave=False)
     timings: dict[str, float] = {}
     t = time.perf_counter()
     bar.set_postfix_str("PSF stack")

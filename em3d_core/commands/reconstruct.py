@@ -1,25 +1,29 @@
-"""``em3d reconstruct``: the multi-stage fusion of one raw frame (depth, normals, n_s, material)."""
+"""``em3d reconstruct``: the multi-stage fusion of one raw frame (depth, normals, n_s, material).
+
+Only click is imported with this module (``em3d reconstruct --help`` stays instant); the numerics are
+imported when the command runs.
+"""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
-import numpy as np
 
-from em3d_core.camera import load_camera
-from em3d_core.errors import InputError
-from em3d_core.io import prepare_out_dir, read_raw
-from em3d_core.reconstruct import OUTPUT_FILES, check_frame, reconstruct as run_reconstruct, save_result
-from em3d_core.runtime import retain_freed_memory
+if TYPE_CHECKING:
+    import numpy as np
 
 
-def _read_mask(path: Path) -> np.ndarray:
-    import imageio.v3 as iio
+def _read_mask(path: Path) -> "np.ndarray":
+    import numpy as np
+
+    from em3d_core.errors import InputError
+    from em3d_core.io import read_image
 
     if not path.is_file():
         raise InputError("no such file", path=path, field="--mask")
     try:
-        m = np.asarray(iio.imread(path))
+        m = np.asarray(read_image(path))
     except Exception as exc:   # imageio raises many types; the user needs one line
         raise InputError(f"cannot read image ({type(exc).__name__}: {exc})", path=path, field="--mask") from None
     if m.ndim == 3:
@@ -53,10 +57,21 @@ def reconstruct(raw: Path, camera_path: Path, out_dir: Path, mask_path: Path | N
     metres) and the stage figures OUT/figures/*.png (like the paper's Fig. S12). The maps are on the
     working grid: full resolution for 'paper', 2x2 superpixels for 'improved'.
     """
-    cam = load_camera(camera_path)
-    frame = read_raw(raw)
-    check_frame(frame, cam, path=str(raw))              # before anything is created on disk
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numpy as np
+
+    from em3d_core.camera import load_camera
+    from em3d_core.io import prepare_out_dir, read_raw
+    from em3d_core.runtime import retain_freed_memory
+
     retain_freed_memory()                                 # full-grid temporaries reuse mapped pages
+    cam = load_camera(camera_path)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        reading = pool.submit(read_raw, raw)     # the PNG decodes (without the GIL) while the numerics import
+        from em3d_core.reconstruct import OUTPUT_FILES, check_frame, reconstruct as run_reconstruct, save_result
+        frame = reading.result()
+    check_frame(frame, cam, path=str(raw))              # before anything is created on disk
     mask = _read_mask(mask_path) if mask_path is not None else None
     prepare_out_dir(out_dir, list(OUTPUT_FILES), force=force)
     result = run_reconstruct(frame, cam, mask=mask, method=method, progress=progress)

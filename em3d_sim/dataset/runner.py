@@ -349,7 +349,7 @@ def _run(cfg: DatasetConfig, root: Path, manifest: Manifest, todo: list[int], li
         from distributed import Client, LocalCluster, as_completed
     except ImportError:
         raise InputError("'em3d dataset generate' needs Dask; install it with: pip install 'em3d[dist]'") from None
-    from tqdm import tqdm
+    from em3d_core.progress import progress_bar
 
     cluster = None
     if scheduler is None:
@@ -371,7 +371,7 @@ def _run(cfg: DatasetConfig, root: Path, manifest: Manifest, todo: list[int], li
         futures = [client.submit(run_sample, cfg, k, library, root_s, sample_fn, options,
                                  key=f"em3d-sample-{options['config_sha256'][:12]}-{k}", pure=False)
                    for k in todo]
-        bar = tqdm(total=len(todo), desc="dataset", unit="sample", disable=not progress, dynamic_ncols=True)
+        bar = progress_bar(total=len(todo), desc="dataset", unit="sample", progress=progress, dynamic_ncols=True)
         try:
             for fut in as_completed(futures):
                 try:
@@ -460,13 +460,13 @@ def _plan(cfg: DatasetConfig, root: Path, manifest: Manifest, *, progress: bool)
     Clears ``.tmp`` debris, removes sample folders that are not complete, and compacts the manifest to
     the records of complete samples.
     """
-    from tqdm import tqdm
+    from em3d_core.progress import progress_bar
 
     shutil.rmtree(root / TMP_DIR, ignore_errors=True)
     records = manifest.records()
     keep: dict[str, dict[str, Any]] = {}
     todo: list[int] = []
-    for k in tqdm(range(cfg.n), desc="checking", unit="sample", disable=not progress or not records, leave=False):
+    for k in progress_bar(range(cfg.n), desc="checking", unit="sample", progress=progress and bool(records), leave=False):
         sid = sample_id(k)
         rec = records.get(sid)
         folder = root / SAMPLES_DIR / sid

@@ -53,11 +53,10 @@ def psf(preset: str | None, camera_path: str | None, out: str, n_depths: int, es
     OUT/camera.toml (the camera with its [calibration]), OUT/psf_report.json and figures. The stack
     is cached ($EM3D_CACHE_DIR or ~/.cache/em3d) under a key of every optics parameter.
     """
-    from tqdm import tqdm
-
     from em3d_core.camera import PRESET_DIR, PRESETS, Camera, load_camera, preset_camera, save_camera
     from em3d_core.errors import InputError
     from em3d_core.io import prepare_out_dir, write_json
+    from em3d_core.progress import progress_bar
     from em3d_sim.optics.build import build_psf_stack, cache_paths, cached_design
     from em3d_sim.optics.calibration import calibrate, calibration_kernels, fit_rotation
     from em3d_sim.optics.figures import save_calibration_figure, save_doe_figure, save_psf_figure
@@ -74,7 +73,7 @@ def psf(preset: str | None, camera_path: str | None, out: str, n_depths: int, es
         cam = preset_camera(preset) if preset else load_camera(camera_path)
     out_dir = prepare_out_dir(out, OUTPUTS, force=force)
     settings = PSFSettings()
-    bar = tqdm(total=5, desc="em3d psf", disable=no_progress)
+    bar = progress_bar(total=5, desc="em3d psf", progress=not no_progress)
     timings: dict[str, float] = {}
 
     t = time.perf_counter()

@@ -134,7 +134,7 @@ def polychromatic_psfs(psi: np.ndarray, grid: PupilGrid, depths_m: np.ndarray, *
     info : dict with ``captured`` (K,) the share of the light inside the window before
         normalization.
     """
-    from tqdm import tqdm
+    from em3d_core.progress import progress_bar
 
     aperture = grid.aperture().astype(np.float32)
     cgrid = PupilGrid(settings.clear_pupil_samples, grid.diameter_m)
@@ -143,8 +143,8 @@ def polychromatic_psfs(psi: np.ndarray, grid: PupilGrid, depths_m: np.ndarray, *
     kw = dict(focus_distance_m=focus_distance_m, image_distance_m=image_distance_m,
               pixel_pitch_m=pixel_pitch_m, kernel_px=settings.kernel_px, oversample=settings.oversample)
     total = np.zeros((len(depths_m), settings.kernel_px, settings.kernel_px))
-    for lam, wgt in tqdm(list(zip(np.asarray(wavelengths_m), np.asarray(weights))), desc="PSF wavelengths",
-                         disable=not progress, leave=False):
+    for lam, wgt in progress_bar(list(zip(np.asarray(wavelengths_m), np.asarray(weights))), desc="PSF wavelengths",
+                                 progress=progress, leave=False):
         pupil = aperture * np.exp(1j * (psi * (design_wavelength_m / lam))).astype(np.complex64)
         mono = monochromatic_psfs(pupil, grid, depths_m, wavelength_m=lam, **kw)
         if eta < 1.0:
