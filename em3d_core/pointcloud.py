@@ -52,4 +52,4 @@ def write_ply(path: str | Path, points: np.ndarray, *, normals: np.ndarray | Non
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             fh.write(ply_header(points.shape[0], normals=normals is not None, comment=comment))
-            fh.write(memoryview(body).cast("B"))
+            fh.write(body.data)                   # C-contiguous: its bytes, without a copy

@@ -36,3 +36,31 @@ def test_input_error_is_one_line_exit_2():
     assert proc.returncode == 2
     assert proc.stderr.strip() == "em3d: error: cam.toml: sensor.pixel_pitch_m: unphysical value"
     assert "Traceback" not in proc.stderr
+
+
+def _imported(args: list[str]) -> tuple[subprocess.CompletedProcess, set[str]]:
+    """Run ``em3d ARGS`` in a fresh interpreter; its result and the modules it imported."""
+    proc = subprocess.run([sys.executable, "-X", "importtime", "-m", "em3d_core.cli", *args],
+                          capture_output=True, text=True)
+    mods = {line.split("|")[-1].strip() for line in proc.stderr.splitlines() if line.startswith("import time:")}
+    return proc, mods
+
+
+PLUGIN_PACKAGES = {"em3d_sim", "benchmark", "mitsuba", "drjit", "dask", "distributed", "trimesh"}
+
+
+def test_reconstruct_loads_only_its_own_command(tmp_path):
+    """`em3d reconstruct` imports no plugin; its --help not even numpy, the numerics or importlib.metadata."""
+    proc, mods = _imported(["reconstruct", "--help"])
+    assert proc.returncode == 0 and "--no-figures" in proc.stdout
+    assert not {m.split(".")[0] for m in mods} & (PLUGIN_PACKAGES | {"numpy"})
+    assert "importlib.metadata" not in mods and "em3d_core.reconstruct" not in mods
+
+    cam = tmp_path / "camera.toml"
+    cam.write_text(CliRunner().invoke(main, ["camera"]).output)
+    proc, mods = _imported(["reconstruct", str(tmp_path / "absent.png"), "--camera", str(cam),
+                            "--out", str(tmp_path / "out")])
+    assert proc.returncode == 2 and "absent.png: no such file" in proc.stderr
+    assert "em3d_core.reconstruct" in mods                   # the command ran past its imports
+    assert not {m.split(".")[0] for m in mods} & PLUGIN_PACKAGES
+    assert not (tmp_path / "out").exists()

@@ -1,12 +1,15 @@
-"""File I/O: EXR and PNG round trips, atomic writes, refusal to overwrite, raw-frame checks."""
+"""File I/O: EXR and PNG round trips, atomic writes, refusal to overwrite, raw-frame checks, file modes."""
 from __future__ import annotations
+
+import os
+import stat
 
 import numpy as np
 import pytest
 
 from em3d_core.errors import InputError, OutputExistsError
-from em3d_core.io import (atomic_path, prepare_out_dir, read_exr, read_exr_attributes, read_json, read_raw,
-                          write_exr, write_json, write_raw_png)
+from em3d_core.io import (EXR_COMPRESSIONS, atomic_path, prepare_out_dir, read_exr, read_exr_attributes, read_image,
+                          read_json, read_raw, write_exr, write_json, write_raw_png)
 
 
 def test_exr_round_trip_keeps_float32_bits(tmp_path, rng):
@@ -69,3 +72,53 @@ def test_prepare_out_dir_refuses_overwrite(tmp_path):
 def test_json_nan_becomes_null(tmp_path):
     write_json(tmp_path / "m.json", {"x": float("nan"), "y": np.float32(2.5), "z": np.arange(2)})
     assert read_json(tmp_path / "m.json") == {"x": None, "y": 2.5, "z": [0, 1]}
+
+
+@pytest.mark.parametrize("compression", list(EXR_COMPRESSIONS))
+def test_exr_every_compression_keeps_float32_bits(tmp_path, rng, compression):
+    """Every compression is lossless: the bits read back, NaN, infinities, signed zero and denormals too."""
+    z = rng.uniform(0.5, 1.8, (37, 53)).astype(np.float32)
+    z[rng.random(z.shape) < 0.2] = np.nan
+    z[0, :4] = [np.inf, -np.inf, -0.0, np.float32(1e-42)]
+    chans = {"Z": z, "N.X": rng.normal(size=z.shape).astype(np.float32), "segment": np.ones(z.shape, np.float32)}
+    write_exr(tmp_path / "t.exr", chans, compression=compression)
+    back = read_exr(tmp_path / "t.exr")
+    for k, v in chans.items():
+        np.testing.assert_array_equal(back[k].view(np.uint32), v.view(np.uint32))
+    with pytest.raises(ValueError, match="compression"):
+        write_exr(tmp_path / "u.exr", chans, compression="dwaa")        # lossy: refused
+
+
+@pytest.mark.parametrize("dtype, top", [(np.uint16, 4095), (np.uint16, 65535), (np.uint8, 255)])
+def test_png_read_is_the_array_imageio_reads(tmp_path, rng, dtype, top):
+    """The direct Pillow decode gives imageio's array, dtype included (the reader before it)."""
+    import imageio.v3 as iio
+
+    raw = rng.integers(0, top + 1, (24, 34), dtype=dtype)
+    iio.imwrite(tmp_path / "f.png", raw)
+    old = iio.imread(tmp_path / "f.png")
+    new = read_raw(tmp_path / "f.png")
+    assert new.dtype == old.dtype == dtype
+    np.testing.assert_array_equal(new, old)
+    np.testing.assert_array_equal(new, raw)
+    iio.imwrite(tmp_path / "rgb.png", rng.integers(0, 256, (8, 6, 3), dtype=np.uint8))  # not a raw frame:
+    np.testing.assert_array_equal(read_image(tmp_path / "rgb.png"), iio.imread(tmp_path / "rgb.png"))
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o027, 0o077])
+def test_written_files_honour_the_umask(tmp_path, rng, umask):
+    from em3d_core.pointcloud import write_ply
+
+    old = os.umask(umask)
+    try:
+        write_json(tmp_path / "a.json", {"a": 1})
+        write_raw_png(tmp_path / "r.png", rng.integers(0, 4096, (4, 6), dtype=np.uint16))
+        write_exr(tmp_path / "d.exr", {"Z": np.ones((4, 6), np.float32)})
+        write_ply(tmp_path / "c.ply", np.ones((3, 3)))
+        with atomic_path(tmp_path / "f.txt") as tmp:
+            tmp.write_text("x")
+    finally:
+        os.umask(old)
+    for name in ("a.json", "r.png", "d.exr", "c.ply", "f.txt"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o666 & ~umask, name
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "c.ply", "d.exr", "f.txt", "r.png"]
