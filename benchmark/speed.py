@@ -1,8 +1,8 @@
 """Speed benchmarks of every area: ``python -m benchmark.speed`` (``make bench``).
 
-Runs ``main()`` of every ``benchmark/speed_*.py`` (each area writes its own: polarimetry, PSF,
-simulation, reconstruction, datasets), in name order, each in this process, and prints their numbers
-under a header; a module that fails is reported and the others still run. Exit status 1 when any failed.
+Runs ``main()`` of every ``benchmark/speed_*.py`` (each area writes its own: the ``em3d reconstruct``
+command, datasets, polarimetry, PSF, reconstruction, simulation), in name order, each in this
+process, and prints their numbers under a header; a module that fails is reported and the others still run. Exit status 1 when any failed.
 """
 from __future__ import annotations
 

@@ -12,7 +12,10 @@ Prints, for ``--repeat`` runs each (best and median, beside the load average: th
 - the split of one command's work, timed phase by phase in a fresh interpreter: ``startup`` (the
   interpreter alone, ``python -c pass``), ``imports`` (the CLI and the modules ``em3d reconstruct``
   loads), ``read`` (camera file and raw PNG), ``reconstruct`` (``reconstruct()``), ``write``
-  (``save_result`` without figures: EXR, PLY, JSON) and ``figures`` (the stage figures).
+  (``save_result`` without figures: EXR, PLY, JSON) and ``figures`` (the stage figures). The phases
+  run one after the other here; the command overlaps some of them (the PNG decodes while the
+  numerics import, the EXR and PLY files are written while the figures are drawn), so its wall time
+  is below the sum.
 
 Usage: python -m benchmark.speed_cli [--repeat N] [--frame DIR] [--keep-out DIR]
 """
@@ -118,7 +121,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     ap.add_argument("--repeat", type=int, default=3, help="runs of each measurement (default 3)")
     ap.add_argument("--frame", type=Path, default=None, help="folder with raw.png and camera.toml")
     ap.add_argument("--keep-out", type=Path, default=None, help="write the outputs here (default: a temporary folder)")
-    args = ap.parse_args(argv)
+    args = ap.parse_args([] if argv is None else argv)     # benchmark.speed calls main() bare
     t0 = time.perf_counter()
     frame = frame_dir(args.frame)
     print(f"frame {frame} ready in {time.perf_counter() - t0:.1f} s ({os.cpu_count()} cores)", flush=True)
@@ -148,4 +151,4 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
 
 
 if __name__ == "__main__":
-    main()
+    main(sys.argv[1:])
