@@ -2,7 +2,8 @@
 
 Runs ``main()`` of every ``benchmark/speed_*.py`` (each area writes its own: the ``em3d reconstruct``
 command, datasets, polarimetry, PSF, reconstruction, simulation), in name order, each in this
-process, and prints their numbers under a header; a module that fails is reported and the others still run. Exit status 1 when any failed.
+process, and prints their numbers under a header; a module that fails is reported and the others
+still run. Exit status 1 when any failed.
 """
 from __future__ import annotations
 
