@@ -74,29 +74,29 @@ def _summary(pol: Polarimetry) -> dict[str, float]:
 
 
 def _figures(pol: Polarimetry, out: Path, *, title: str) -> None:
-    """DoLP (0..1) and AoLP (degrees, cyclic colormap) figures, with colorbars."""
+    """DoLP (0..1) and AoLP (degrees, cyclic colormap) figures, with colorbars, in the stage figures' style."""
     import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     from em3d_core.io import atomic_path
+    from em3d_core.recon_figures import STYLE
 
     h, w = pol.dolp.shape
     size = (7.0, 7.0 * h / w + 0.6)
-    for name, data, kwargs, label in (
-        ("dolp.png", pol.dolp, {"cmap": "viridis", "vmin": 0.0, "vmax": 1.0}, "DoLP"),
-        ("aolp.png", np.degrees(pol.aolp), {"cmap": "twilight", "vmin": 0.0, "vmax": 180.0}, "AoLP (deg)"),
-    ):
-        fig, ax = plt.subplots(figsize=size, layout="constrained")
-        im = ax.imshow(data, interpolation="antialiased", **kwargs)
-        ax.set_title(f"{title}: {label} ({pol.method})")
-        ax.set_xlabel("u (px)")
-        ax.set_ylabel("v (px)")
-        cb = fig.colorbar(im, ax=ax, shrink=0.85)
-        cb.set_label(label)
-        if name == "aolp.png":
-            cb.set_ticks([0, 45, 90, 135, 180])
-        with atomic_path(out / name) as tmp:
-            fig.savefig(tmp, dpi=100, metadata={"Software": None})
-        plt.close(fig)
+    with matplotlib.rc_context(STYLE):
+        for name, data, kwargs, label in (
+            ("dolp.png", pol.dolp, {"cmap": "viridis", "vmin": 0.0, "vmax": 1.0}, "DoLP"),
+            ("aolp.png", np.degrees(pol.aolp), {"cmap": "twilight", "vmin": 0.0, "vmax": 180.0}, "AoLP (deg)"),
+        ):
+            fig = Figure(figsize=size, layout="constrained")
+            ax = fig.subplots()
+            im = ax.imshow(data, interpolation="antialiased", **kwargs)
+            ax.set_title(f"{title}: {label} ({pol.method})")
+            ax.set_xlabel("u (px)")
+            ax.set_ylabel("v (px)")
+            cb = fig.colorbar(im, ax=ax, shrink=0.85)
+            cb.set_label(label)
+            if name == "aolp.png":
+                cb.set_ticks([0, 45, 90, 135, 180])
+            with atomic_path(out / name) as tmp:
+                fig.savefig(tmp, dpi=100, metadata={"Software": None})
