@@ -1586,7 +1586,7 @@ def save_result(result: ReconstructionResult, out_dir, *, force: bool = False, f
     ``pointcloud.ply`` and the stage figures (``figures/``) into ``out_dir``.
 
     The EXR files are uncompressed (lossless, like any EXR compression; ~10x faster to write than
-    ZIP). They and the point cloud are written on a second thread while the figures are drawn.
+    ZIP). They and the point cloud are written on two threads while the figures are drawn.
     Refuses to overwrite existing outputs unless ``force``. Returns the ``result.json`` content.
     """
     import json
@@ -1604,23 +1604,27 @@ def save_result(result: ReconstructionResult, out_dir, *, force: bool = False, f
     attrs = {"em3d_settings": json.dumps(summary["settings"], sort_keys=True), "em3d_method": result.method,
              "em3d_binning": str(result.binning)}
 
+    n = result.normals
+
     def write_maps() -> None:
         write_exr(out / "depth.exr", {"Z": result.depth, "confidence": result.confidence,
                                       "segment": result.labels.astype(np.float32)},
                   attributes=attrs, compression="none")
-        n = result.normals
         write_exr(out / "normals.exr", {"N.X": n[..., 0], "N.Y": n[..., 1], "N.Z": n[..., 2]},
                   attributes=attrs, compression="none")
+
+    def write_points() -> None:
         x, y, _ = _grid_rays(result.camera, result.depth.shape, result.binning)
         pts, ok = depth_to_points(result.depth, x, y)
         write_ply(out / "pointcloud.ply", pts, normals=np.nan_to_num(n[ok], nan=0.0),
                   comment=f"em3d reconstruct, method {result.method}, camera frame (OpenCV), metres")
 
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        maps_written = pool.submit(write_maps)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        files = [pool.submit(write_maps), pool.submit(write_points)]
         if figures:
             from em3d_core.recon_figures import save_stage_figures
             summary["figures"] = [str(p.relative_to(out)) for p in save_stage_figures(result, out / "figures")]
-        maps_written.result()
+        for f in files:
+            f.result()
     write_json(out / "result.json", summary)
     return summary
