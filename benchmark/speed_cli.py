@@ -143,8 +143,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     best = {k: min(s[k] for s in splits) for k in PHASES}
     print("split (median | best, s): " + "  ".join(f"{k} {med[k]:.2f} | {best[k]:.2f}" for k in PHASES)
           + f"; sum of medians {sum(med.values()):.2f} s; load average {load:.2f}")
-    result = {"no_figures_best_s": min(walls["no_figures"]), "no_figures_median_s": statistics.median(walls["no_figures"]),
-              "figures_best_s": min(walls["figures"]), "figures_median_s": statistics.median(walls["figures"])}
+    result = {}
+    for key, xs in walls.items():
+        result[f"{key}_best_s"], result[f"{key}_median_s"] = min(xs), statistics.median(xs)
     result.update({f"{k}_median_s": v for k, v in med.items()})
     result["load_average"] = load
     return result

@@ -46,7 +46,8 @@ def _read_mask(path: Path) -> "np.ndarray":
                    "file's reconstruction.method.")
 @click.option("--force", is_flag=True, help="Replace existing outputs in --out.")
 @click.option("--no-figures", is_flag=True, help="Skip the stage figures.")
-@click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar (drawn only when stderr is a terminal).")
+@click.option("--progress/--no-progress", default=True, show_default=True,
+              help="Progress bar (drawn only when stderr is a terminal).")
 def reconstruct(raw: Path, camera_path: Path, out_dir: Path, mask_path: Path | None, method: str | None,
                 force: bool, no_figures: bool, progress: bool) -> None:
     """Reconstruct absolute depth, normals and surface indices from the RAW mosaic frame.
