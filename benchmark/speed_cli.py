@@ -13,9 +13,8 @@ Prints, for ``--repeat`` runs each (best and median, beside the load average: th
   interpreter alone, ``python -c pass``), ``imports`` (the CLI and the modules ``em3d reconstruct``
   loads), ``read`` (camera file and raw PNG), ``reconstruct`` (``reconstruct()``), ``write``
   (``save_result`` without figures: EXR, PLY, JSON) and ``figures`` (the stage figures). The phases
-  run one after the other here; the command overlaps some of them (the PNG decodes while the
-  numerics import, the EXR and PLY files are written while the figures are drawn), so its wall time
-  is below the sum.
+  run one after the other here; the command overlaps two of them (the EXR and PLY files are
+  written on threads while the figures are drawn), so its wall time is below the sum.
 
 Usage: python -m benchmark.speed_cli [--repeat N] [--frame DIR] [--keep-out DIR]
 """

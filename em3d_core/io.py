@@ -163,8 +163,8 @@ def read_image(path: str | Path) -> np.ndarray:
     """The pixels of an image file as imageio's ``imread`` returns them, for any format it reads.
 
     Single-image greyscale PNGs of 16 or 8 bits (the raw frames) are decoded by Pillow directly:
-    the same array, without imageio's plugin search and its ~0.1 s import; the decode itself releases
-    the GIL, so another thread can import or compute meanwhile. Everything else goes through imageio.
+    the same array, without imageio's plugin search and its ~0.1 s import. Everything else goes
+    through imageio.
     """
     from PIL import Image
 
@@ -199,8 +199,8 @@ def write_exr(path: str | Path, channels: Mapping[str, np.ndarray], *,
     """Write float32 channels (each (H, W)) to a scanline EXR, atomically.
 
     ``compression`` is one of :data:`EXR_COMPRESSIONS`, all lossless (the float32 bits read back
-    unchanged). "zip" (the default) makes files ~40 % smaller; "none" writes ~10x faster (~0.05 s
-    instead of ~0.6 s for a 1.25 Mpx, 6-channel pair on the project's machines).
+    unchanged). "zip" (the default) makes files ~40 % smaller; "none" writes ~4x faster (0.08 s
+    against 0.32 s for a pair of 1224 x 1024 files of 3 channels each, on the project's machines).
     ``attributes`` become string header attributes (e.g. the JSON of the settings that made the file).
     """
     import OpenEXR

@@ -1585,7 +1585,7 @@ def save_result(result: ReconstructionResult, out_dir, *, force: bool = False, f
     """Write ``depth.exr`` (Z, confidence, segment), ``normals.exr``, ``result.json``,
     ``pointcloud.ply`` and the stage figures (``figures/``) into ``out_dir``.
 
-    The EXR files are uncompressed (lossless, like any EXR compression; ~10x faster to write than
+    The EXR files are uncompressed (lossless, like any EXR compression; ~4x faster to write than
     ZIP). They and the point cloud are written on two threads while the figures are drawn.
     Refuses to overwrite existing outputs unless ``force``. Returns the ``result.json`` content.
     """

@@ -56,11 +56,17 @@ def test_reconstruct_loads_only_its_own_command(tmp_path):
     assert not {m.split(".")[0] for m in mods} & (PLUGIN_PACKAGES | {"numpy"})
     assert "importlib.metadata" not in mods and "em3d_core.reconstruct" not in mods
 
+    import numpy as np
+
+    from em3d_core.camera import preset_camera
+    from em3d_core.io import write_raw_png
+
     cam = tmp_path / "camera.toml"
     cam.write_text(CliRunner().invoke(main, ["camera"]).output)
-    proc, mods = _imported(["reconstruct", str(tmp_path / "absent.png"), "--camera", str(cam),
+    write_raw_png(tmp_path / "black.png", np.zeros(preset_camera("em3d-prototype").frame_shape, np.uint16))
+    proc, mods = _imported(["reconstruct", str(tmp_path / "black.png"), "--camera", str(cam),
                             "--out", str(tmp_path / "out")])
-    assert proc.returncode == 2 and "absent.png: no such file" in proc.stderr
-    assert "em3d_core.reconstruct" in mods                   # the command ran past its imports
+    assert proc.returncode == 2 and "the frame is black" in proc.stderr     # refused by the numerics' checks
+    assert "em3d_core.reconstruct" in mods
     assert not {m.split(".")[0] for m in mods} & PLUGIN_PACKAGES
     assert not (tmp_path / "out").exists()

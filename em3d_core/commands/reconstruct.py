@@ -58,21 +58,19 @@ def reconstruct(raw: Path, camera_path: Path, out_dir: Path, mask_path: Path | N
     metres) and the stage figures OUT/figures/*.png (like the paper's Fig. S12). The maps are on the
     working grid: full resolution for 'paper', 2x2 superpixels for 'improved'.
     """
-    from concurrent.futures import ThreadPoolExecutor
-
     import numpy as np
 
     from em3d_core.camera import load_camera
     from em3d_core.io import prepare_out_dir, read_raw
     from em3d_core.runtime import retain_freed_memory
 
-    retain_freed_memory()                                 # full-grid temporaries reuse mapped pages
     cam = load_camera(camera_path)
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        reading = pool.submit(read_raw, raw)     # the PNG decodes (without the GIL) while the numerics import
-        from em3d_core.reconstruct import OUTPUT_FILES, check_frame, reconstruct as run_reconstruct, save_result
-        frame = reading.result()
+    frame = read_raw(raw)
+    # the numerics' modules (~0.6 s of imports) once the inputs are read: a wrong path fails at once
+    from em3d_core.reconstruct import OUTPUT_FILES, check_frame, reconstruct as run_reconstruct, save_result
+
     check_frame(frame, cam, path=str(raw))              # before anything is created on disk
+    retain_freed_memory()                                 # full-grid temporaries reuse mapped pages
     mask = _read_mask(mask_path) if mask_path is not None else None
     prepare_out_dir(out_dir, list(OUTPUT_FILES), force=force)
     result = run_reconstruct(frame, cam, mask=mask, method=method, progress=progress)
