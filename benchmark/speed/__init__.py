@@ -3,16 +3,14 @@
 Each module of this package is one area and runs alone as ``python -m benchmark.speed.<area>``:
 
 ============  =================================================================================
+``cli``       the whole ``em3d reconstruct`` process on a full frame, split into imports, read,
+              reconstruct, write and figures
 ``dataset``   ``em3d dataset generate`` throughput, samples per minute with 1 and 2 workers
 ``polarimetry``  a full frame's polarimetry, every demosaicking method, time and accuracy
 ``psf``       the em3d-prototype PSF stack, cold and from the cache
 ``reconstruct``  one full 2448 x 2048 frame end to end, per stage, and peak memory
 ``simulate``  render against imaging + sensor, and full-frame imaging
 ============  =================================================================================
-
-(``cli``, the whole ``em3d reconstruct`` process split into imports, read, reconstruct, write and
-figures, goes here as ``benchmark/speed/cli.py``: the areas are found by file, so adding the module
-is all it takes.)
 
 ``python -m benchmark.speed`` runs ``main()`` of every area (or of the areas named), in name order,
 each in this process, and prints their numbers under a header; an area that fails is reported and the

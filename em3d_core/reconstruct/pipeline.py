@@ -66,8 +66,8 @@ class _StageClock:
         self.start = self._last = time.perf_counter()
         self._bar = None
         if progress:
-            from tqdm import tqdm
-            self._bar = tqdm(total=len(STAGES), desc="reconstruct", unit="stage")
+            from em3d_core.progress import progress_bar
+            self._bar = progress_bar(total=len(STAGES), desc="reconstruct", unit="stage")
 
     def lap(self, name: str, seconds: float | None = None) -> None:
         """Close stage ``name``: the time since the previous lap, or ``seconds`` (a stage that ran beside
