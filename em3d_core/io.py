@@ -134,7 +134,7 @@ def read_raw(path: str | Path) -> np.ndarray:
     try:
         img = np.load(path) if path.suffix == ".npy" else read_image(path)
     except Exception as exc:  # imageio raises many types; the user needs one line
-        raise InputError(f"cannot read image ({type(exc).__name__}: {exc})", path=path) from None
+        raise InputError(unreadable_image(exc), path=path) from None
     img = np.asarray(img)
     if img.ndim == 3 and img.shape[-1] in (3, 4):
         raise InputError(
@@ -155,6 +155,12 @@ def read_raw(path: str | Path) -> np.ndarray:
     return img
 
 
+def unreadable_image(exc: Exception) -> str:
+    """One line saying why an image could not be read (imageio's messages run over several lines)."""
+    lines = str(exc).strip().splitlines()
+    return f"cannot read image ({type(exc).__name__}: {lines[0] if lines else 'no detail'})"
+
+
 #: Pillow modes read by Pillow directly: single-channel 16-bit (native order) and 8-bit greyscale
 _PILLOW_DIRECT_MODES = ("I;16", "L")
 
@@ -170,9 +176,12 @@ def read_image(path: str | Path) -> np.ndarray:
 
     path = Path(path)
     if path.suffix.lower() == ".png":
-        with Image.open(path) as im:
-            if im.format == "PNG" and im.mode in _PILLOW_DIRECT_MODES and getattr(im, "n_frames", 1) == 1:
-                return np.asarray(im)
+        try:
+            with Image.open(path) as im:
+                if im.format == "PNG" and im.mode in _PILLOW_DIRECT_MODES and getattr(im, "n_frames", 1) == 1:
+                    return np.asarray(im)
+        except (OSError, SyntaxError, ValueError):   # not a PNG, or a damaged one: imageio reads or rejects it
+            pass
     import imageio.v3 as iio
 
     return iio.imread(path)

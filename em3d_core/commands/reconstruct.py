@@ -18,14 +18,14 @@ def _read_mask(path: Path) -> "np.ndarray":
     import numpy as np
 
     from em3d_core.errors import InputError
-    from em3d_core.io import read_image
+    from em3d_core.io import read_image, unreadable_image
 
     if not path.is_file():
         raise InputError("no such file", path=path, field="--mask")
     try:
         m = np.asarray(read_image(path))
     except Exception as exc:   # imageio raises many types; the user needs one line
-        raise InputError(f"cannot read image ({type(exc).__name__}: {exc})", path=path, field="--mask") from None
+        raise InputError(unreadable_image(exc), path=path, field="--mask") from None
     if m.ndim == 3:
         m = m[..., 0]
     if m.ndim != 2:

@@ -32,6 +32,7 @@ def test_raw_png_round_trip_and_determinism(tmp_path, rng):
     assert (tmp_path / "a.png").read_bytes() == (tmp_path / "b.png").read_bytes()
 
 
+@pytest.mark.filterwarnings("ignore:The legacy `DICOM` plugin:DeprecationWarning")   # imageio probing text.png
 def test_raw_checks(tmp_path):
     import imageio.v3 as iio
 
@@ -48,6 +49,17 @@ def test_raw_checks(tmp_path):
         read_raw(tmp_path / "nan.npy")
     with pytest.raises(InputError, match="no such file"):
         read_raw(tmp_path / "absent.png")
+    (tmp_path / "text.png").write_text("not an image")
+    (tmp_path / "cut.png").write_bytes(_png_bytes(tmp_path)[:60])
+    for name in ("text.png", "cut.png"):
+        with pytest.raises(InputError, match="cannot read image") as err:
+            read_raw(tmp_path / name)
+        assert len(str(err.value).splitlines()) == 1, str(err.value)
+
+
+def _png_bytes(tmp_path) -> bytes:
+    write_raw_png(tmp_path / "whole.png", np.arange(64 * 64, dtype=np.uint16).reshape(64, 64))
+    return (tmp_path / "whole.png").read_bytes()
 
 
 def test_atomic_path_leaves_target_untouched_on_error(tmp_path):
