@@ -78,8 +78,10 @@ def _suptitle(name: str, title: str, result: "ReconstructionResult") -> str:
 class _Layout:
     """A figure of ``n`` image panels with their colour bars, drawn again for every stage of ``n`` panels.
 
-    Building axes and colour bars is most of matplotlib's time for a small figure; the stages share
-    two layouts (one and two panels), whose images, colour maps, limits and titles change per stage.
+    Building axes and colour bars took about half of matplotlib's time for these small figures; the
+    stages share two layouts (one and two panels), whose images, colour maps, limits and titles
+    change per stage. The PNGs are written with zlib level 1 (the maps are noisy: Pillow's default
+    level 6 took ~0.2 s more for the seven figures, for files only ~6 % smaller).
     """
 
     def __init__(self, n: int) -> None:
@@ -131,7 +133,8 @@ def save_stage_figures(result: "ReconstructionResult", out_dir: str | Path) -> l
             for key, label, cmap in panels:
                 a = subsample(maps[key]) if key in maps else np.full((2, 2), np.nan)
                 images.append((a, label, cmap, _limits(key, a)))
-            layout = layouts.get(len(panels)) or layouts.setdefault(len(panels), _Layout(len(panels)))
-            layout.draw(images, _suptitle(name, title, result), out / name)
+            if len(panels) not in layouts:
+                layouts[len(panels)] = _Layout(len(panels))
+            layouts[len(panels)].draw(images, _suptitle(name, title, result), out / name)
             written.append(out / name)
     return written
