@@ -20,17 +20,19 @@ METHOD_LABELS = {"dh_raw": "DH-PSF only (raw)", "dh_completed": "DH-PSF only (co
 DPI = 80
 
 
-def _plt():
+def pyplot():
+    """matplotlib's pyplot on the Agg backend (no display needed), imported on first use."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     return plt
 
 
-def _save(fig, path: Path) -> None:
+def save_figure(fig, path: Path) -> None:
+    """Write ``fig`` to ``path`` (atomically, at the benchmark's DPI) and close it."""
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=DPI, bbox_inches="tight")
-    _plt().close(fig)
+    pyplot().close(fig)
 
 
 def _profile_row(mask: np.ndarray) -> int:
@@ -44,7 +46,7 @@ def _profile_row(mask: np.ndarray) -> int:
 def run_figures(out_dir: Path, name: str, truth: Truth, recons: dict[str, Recon],
                 metrics: dict[str, dict[str, Any]], *, main: str = "em3d_improved") -> list[str]:
     """Write the three figures of one run into ``out_dir``; return their file names."""
-    plt = _plt()
+    plt = pyplot()
     out_dir.mkdir(parents=True, exist_ok=True)
     main = main if main in recons else next(iter(recons))
     by_shape = {r.z.shape: resample_truth(truth, r.z.shape) for r in recons.values()}
@@ -90,7 +92,7 @@ def run_figures(out_dir: Path, name: str, truth: Truth, recons: dict[str, Recon]
     ax[3].set_ylabel("Z (mm)")
     ax[3].legend(fontsize=7)
     fig.suptitle(name)
-    _save(fig, out_dir / "depth.png")
+    save_figure(fig, out_dir / "depth.png")
 
     # methods.png: every method's depth and error, same scales
     n = len(recons)
@@ -108,7 +110,7 @@ def run_figures(out_dir: Path, name: str, truth: Truth, recons: dict[str, Recon]
             a.set_yticks([])
     fig.colorbar(im, ax=ax[1].tolist(), shrink=0.8, label="error (mm)")
     fig.suptitle(f"{name}: depth (top, mm, {vlim[0]:.0f}-{vlim[1]:.0f}) and error (bottom)")
-    _save(fig, out_dir / "methods.png")
+    save_figure(fig, out_dir / "methods.png")
 
     # ns.png: n_s per object per method, true index as a line
     objs = [o for o in metrics[main].get("objects", []) if o.get("score", True)]
@@ -131,7 +133,7 @@ def run_figures(out_dir: Path, name: str, truth: Truth, recons: dict[str, Recon]
         a.set_ylim(min(shown) - 0.15, max(shown) + 0.15)
     a.legend(fontsize=7)
     a.set_title(f"{name}: n_s per object")
-    _save(fig, out_dir / "ns.png")
+    save_figure(fig, out_dir / "ns.png")
     return ["depth.png", "methods.png", "ns.png"]
 
 
@@ -142,7 +144,7 @@ def sweep_figure(path: Path, variable: str, rows: list[dict[str, Any]],
     ``rows`` are summary rows of the sweep's runs (``x`` and ``methods[m]["flat"]``); ``n_s_error`` is
     the first scored object's.
     """
-    plt = _plt()
+    plt = pyplot()
     rows = sorted(rows, key=lambda r: r["x"])
     methods = list(rows[0]["methods"]) if rows else []
     fig, ax = plt.subplots(1, len(metrics), figsize=(5 * len(metrics), 3.6), squeeze=False)
@@ -157,7 +159,7 @@ def sweep_figure(path: Path, variable: str, rows: list[dict[str, Any]],
         a.grid(alpha=0.3)
     ax[0, 0].legend(fontsize=7)
     fig.suptitle(f"error against {variable}")
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def _metric(method_row: dict[str, Any], metric: str) -> float:

@@ -214,94 +214,203 @@ class Calibration:
 
 
 @dataclass(frozen=True)
-class Reconstruction:
-    """Settings of the multi-stage fusion (``em3d_core.reconstruct``); defaults follow the paper."""
+class PolarimetrySettings:
+    """Stage 1 (``em3d_core.reconstruct.polarimetry``): Stokes, DoLP and AoLP on the working grid."""
 
-    method: str = "improved"             # "paper" (faithful) or "improved"
-    median_size_px: int = 5              # median filter of DoLP and AoLP (paper's denoising); 0 = off
-    initial_ns: float = 1.5              # surface index assumed before the fit (Supplementary S4)
-    ns_min: float = 1.2
-    ns_max: float = 2.5
-    dcd_downsample: int = 10             # DoLP downsampling before the Laplacian (Eq. S20)
-    gdolp_threshold: float = 0.15
-    dcd_threshold_px: int = 50
-    # --- diffraction cue (em3d_core.depth_cue): cepstrum of overlapping sub-images of S0
+    median_size_px: int = 5              # paper: median filter of DoLP and AoLP (its denoising); 0 = off
+    stokes_sigma_px: float = 1.0         # improved: Gaussian smoothing of S1/S0, S2/S0 on the superpixel grid
+    dark_fraction: float = 0.02          # S0 below this fraction of the frame's 99.9th percentile: no signal
+    min_dolp: float = 0.005              # pixels with a lower DoLP carry no zenith information
+
+    def validate(self, where: str) -> None:
+        _nonneg(self, where, "median_size_px", "stokes_sigma_px", "dark_fraction", "min_dolp")
+
+
+@dataclass(frozen=True)
+class CueSettings:
+    """Stage 2 (``em3d_core.reconstruct.cue``, :mod:`em3d_core.depth_cue`): the cepstrum of overlapping
+    sub-images of S0. docs/studies.md holds the measurements behind the thresholds."""
+
     window_px: int = 96                  # sub-image size on the sensor (pixels); > 2 * ring max + 8
     stride_px: int = 48                  # step between sub-images (pixels): the depth-cue grid
     ring_min_factor: float = 0.75        # ring of lobe separations searched, x calibration separation
     ring_max_factor: float = 1.3
     cepstrum_smooth_px: float = 1.0      # Gaussian smoothing of the cepstrum (pixels)
-    confidence_threshold: float = 0.35   # cepstrum confidence below which a window is a void (chosen on
-                                         # simulated planes: >2 % errors in 3.6 % of the windows kept, 62 %
-                                         # of those below 0.3)
+    confidence_threshold: float = 0.35   # cepstrum confidence below which a window is a void
     min_texture_snr: float = 0.5         # texture/noise variance ratio below which a window is a void
     cue_rescue_floor: float = 0.15       # improved: in a segment where < 40 % of the textured windows pass
                                          # the threshold, windows of at least this confidence that agree
-                                         # (2 %) with a neighbour count too (0 = off, the paper). Paper suite:
-                                         # median depth error 0.56 -> 0.49 %, cylinder 0.58 -> 0.24 %
+                                         # (2 %) with a neighbour count too (0 = off, the paper)
     cue_level_pooled: bool = False       # improved: each segment's absolute level from a second cue whose
                                          # windows' power spectra are pooled with their 3x3 neighbours'
-                                         # (Bartlett; the paper: each window alone). Cylinder at 0.6 m: valid
-                                         # windows 29/81 -> 80/81, per-window error 5.0 -> 2.4 mm
-    # --- segmentation / completion (coarse depth-cue grid)
-    depth_jump_rel: float = 0.06         # relative depth step between neighbouring windows = an edge
-    min_segment_px: int = 400            # segments smaller than this (working-grid pixels) are dropped
-    dark_fraction: float = 0.02          # S0 below this fraction of the frame's 99.9th percentile: no signal
-    completion_sigma_px: float = 1.0     # Gaussian smoothing after void filling (depth-cue cells)
-    # --- polarization (improved method)
-    stokes_sigma_px: float = 1.0         # Gaussian smoothing of S1/S0, S2/S0 on the superpixel grid
-    min_dolp: float = 0.005              # pixels with a lower DoLP carry no zenith information
-    zenith_debiased_dolp: bool = False   # improved: zeniths from the DoLP with its noise bias removed per
-                                         # segment (surface_index.debias_dolp). Paper suite: mean normal
-                                         # error lower on 37 of 39 runs (distance planes 14.6-21.8 -> 7.7-19.8
-                                         # deg); off by default: the quick 512 px sphere's azimuth gate
-                                         # (0.9688) reads 0.9658 (near-frontal pixels lose their azimuth)
-    # --- integration (improved method)
-    integration_downsample: int = 2      # solve grid = working grid / this
-    joint_azimuth: bool = True           # improved: azimuth sign from the joint polarization/cue solve
-                                         # (em3d_core.polarization_depth)
-    ns_min_chi2: float = 0.0             # improved: n_s counts as determined only if the relief fit's
-                                         # chi-square rises by this 0.05 away, (0.05 / sigma)^2 (4 = 2 sigma;
-                                         # 0 = off)
-    ns_max_sigma: float = 0.015          # improved: n_s counts as determined only if its 1-sigma uncertainty
-                                         # (surface_index.fit_relief_index: misfit curvature against the
-                                         # cue's residual noise, plus the apex/limb split's disagreement) is
-                                         # at most this: 0.015 names a material within 0.03 at 2 sigma; a
-                                         # segment too small for the relief fit (Eq. S22 fallback, no
-                                         # uncertainty) is then undetermined too. 0 = off (any fit off the
-                                         # search bounds is claimed)
-    cue_sigma_rel: float = 0.005         # relative noise of one raw cue window (joint azimuth solve's prior)
-    sign_smoothness: float = 1.0         # joint solve: smoothness of the azimuth sign field (x a pixel's data)
-    convexity_weight: float = 0.0        # joint solve: convexity prior (azimuth toward rising DoLP), 0 = off
-                                         # (off: helps the cylinder and the quick sphere, but flips part
-                                         # of a box face next to a DoLP step)
-    contour_weight: float = 1.0          # joint solve: occluding-contour condition (normal out of the object)
-    min_joint_windows: int = 6           # cue windows on a segment needed for the joint solve
-    joint_max_unknowns: int = 12000      # joint solve grid: at most ~this many pixels per segment
-    joint_family_unknowns: int = 3000    # joint solve: the family test's (coarser) grid
-    prior_weight: float = 1e-4           # weight of the completed depth prior against the normals (it sets
-                                         # the absolute level; the normals the shape)
-    # --- material identification
-    material_tolerance: float = 0.03     # |n_s - ior| within which a material is named (else unknown)
+    cue_sigma_rel: float = 0.005         # relative noise of one raw cue window (outlier floor, joint prior)
 
     def validate(self, where: str) -> None:
-        if self.method not in ("paper", "improved"):
-            raise InputError(f"must be 'paper' or 'improved', got {self.method!r}", field=f"{where}.method")
-        _nonneg(self, where, "median_size_px", "completion_sigma_px", "stokes_sigma_px", "min_dolp", "convexity_weight", "contour_weight", "ns_min_chi2", "ns_max_sigma",
-                "confidence_threshold", "dark_fraction", "min_texture_snr")
-        _positive(self, where, "dcd_downsample", "gdolp_threshold", "dcd_threshold_px", "window_px",
-                  "stride_px", "ring_min_factor", "ring_max_factor", "cepstrum_smooth_px", "depth_jump_rel",
-                  "min_segment_px", "integration_downsample", "prior_weight", "material_tolerance",
-                  "cue_sigma_rel", "sign_smoothness", "min_joint_windows", "joint_max_unknowns",
-                  "joint_family_unknowns")
-        if not 1.0 < self.ns_min < self.initial_ns < self.ns_max:
-            raise InputError("need 1 < ns_min < initial_ns < ns_max", field=f"{where}.initial_ns")
+        _nonneg(self, where, "confidence_threshold", "min_texture_snr")
+        _positive(self, where, "window_px", "stride_px", "ring_min_factor", "ring_max_factor", "cepstrum_smooth_px",
+                  "cue_sigma_rel")
         if self.ring_max_factor <= self.ring_min_factor:
             raise InputError("must exceed ring_min_factor", field=f"{where}.ring_max_factor")
         if self.confidence_threshold >= 1:
             raise InputError("must be below 1", field=f"{where}.confidence_threshold")
         if not 0 <= self.cue_rescue_floor < self.confidence_threshold:
             raise InputError("must be in [0, confidence_threshold)", field=f"{where}.cue_rescue_floor")
+
+
+@dataclass(frozen=True)
+class SegmentationSettings:
+    """Stage 3 (``em3d_core.reconstruct.segmentation``): the DoLP continuity test (Eq. S20) and segments."""
+
+    dcd_downsample: int = 10             # DoLP downsampling before the Laplacian (Eq. S20)
+    gdolp_threshold: float = 0.15
+    dcd_threshold_px: int = 50
+    depth_jump_rel: float = 0.06         # relative depth step between neighbouring windows = an edge
+    min_segment_px: int = 400            # segments smaller than this (working-grid pixels) are dropped
+
+    def validate(self, where: str) -> None:
+        _positive(self, where, "dcd_downsample", "gdolp_threshold", "dcd_threshold_px", "depth_jump_rel",
+                  "min_segment_px")
+
+
+@dataclass(frozen=True)
+class CompletionSettings:
+    """Stage 4 (``em3d_core.reconstruct.completion``)."""
+
+    completion_sigma_px: float = 1.0     # Gaussian smoothing after void filling (depth-cue cells)
+
+    def validate(self, where: str) -> None:
+        _nonneg(self, where, "completion_sigma_px")
+
+
+@dataclass(frozen=True)
+class AzimuthSettings:
+    """Stage 5 (``em3d_core.reconstruct.azimuth``): the improved method's joint polarization/cue solve."""
+
+    joint_azimuth: bool = True           # improved: azimuth sign from the joint polarization/cue solve
+    sign_smoothness: float = 1.0         # smoothness of the azimuth sign field (x a pixel's data)
+    convexity_weight: float = 0.0        # convexity prior (azimuth toward rising DoLP), 0 = off (it flips
+                                         # part of a box face next to a DoLP step)
+    contour_weight: float = 1.0          # occluding-contour condition (normal out of the object)
+    min_joint_windows: int = 6           # cue windows on a segment needed for the joint solve
+    joint_max_unknowns: int = 12000      # joint solve grid: at most ~this many pixels per segment
+    joint_family_unknowns: int = 3000    # the family test's (coarser) grid
+
+    def validate(self, where: str) -> None:
+        _nonneg(self, where, "convexity_weight", "contour_weight")
+        _positive(self, where, "sign_smoothness", "min_joint_windows", "joint_max_unknowns", "joint_family_unknowns")
+
+
+@dataclass(frozen=True)
+class SurfaceIndexSettings:
+    """Stage 6 (``em3d_core.reconstruct.surface_index``): n_s per segment."""
+
+    initial_ns: float = 1.5              # surface index assumed before the fit (Supplementary S4)
+    ns_min: float = 1.2
+    ns_max: float = 2.5
+    ns_max_sigma: float = 0.015          # improved: n_s counts as determined only if its 1-sigma uncertainty
+                                         # is at most this (0.015 names a material within 0.03 at 2 sigma); a
+                                         # segment too small for the relief fit is then undetermined too. 0 = off
+    ns_min_chi2: float = 0.0             # improved: n_s determined only if the relief fit's chi-square rises by
+                                         # this 0.05 away, (0.05 / sigma)^2 (4 = 2 sigma; 0 = off)
+    zenith_debiased_dolp: bool = False   # improved: zeniths from the DoLP with its noise bias removed per
+                                         # segment (surface_index.debias_dolp); off: near-frontal pixels lose
+                                         # their azimuth on the quick 512 px sphere
+
+    def validate(self, where: str) -> None:
+        _nonneg(self, where, "ns_max_sigma", "ns_min_chi2")
+        if not 1.0 < self.ns_min < self.initial_ns < self.ns_max:
+            raise InputError("need 1 < ns_min < initial_ns < ns_max", field=f"{where}.initial_ns")
+
+
+@dataclass(frozen=True)
+class IntegrationSettings:
+    """Stage 7 (``em3d_core.reconstruct.integration``)."""
+
+    integration_downsample: int = 2      # solve grid = working grid / this
+    prior_weight: float = 1e-4           # weight of the completed depth prior against the normals (it sets
+                                         # the absolute level; the normals the shape)
+
+    def validate(self, where: str) -> None:
+        _positive(self, where, "integration_downsample", "prior_weight")
+
+
+@dataclass(frozen=True)
+class MaterialSettings:
+    """Stage 8 (``em3d_core.reconstruct.material``)."""
+
+    material_tolerance: float = 0.03     # |n_s - ior| within which a material is named (else unknown)
+
+    def validate(self, where: str) -> None:
+        _positive(self, where, "material_tolerance")
+
+
+#: the stage tables of ``[reconstruction]``, in pipeline order
+RECONSTRUCTION_STAGES: dict[str, type] = {
+    "polarimetry": PolarimetrySettings, "cue": CueSettings, "segmentation": SegmentationSettings,
+    "completion": CompletionSettings, "azimuth": AzimuthSettings, "surface_index": SurfaceIndexSettings,
+    "integration": IntegrationSettings, "material": MaterialSettings}
+#: which stage table holds each setting (for camera files written before the grouping)
+_STAGE_OF = {f.name: stage for stage, cls in RECONSTRUCTION_STAGES.items() for f in dataclasses.fields(cls)}
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """Settings of the multi-stage fusion (``em3d_core.reconstruct``), one table per stage
+    (``[reconstruction.cue]`` and so on); defaults follow the paper where it gives them."""
+
+    method: str = "improved"             # "paper" (faithful) or "improved"
+    polarimetry: PolarimetrySettings = field(default_factory=PolarimetrySettings)
+    cue: CueSettings = field(default_factory=CueSettings)
+    segmentation: SegmentationSettings = field(default_factory=SegmentationSettings)
+    completion: CompletionSettings = field(default_factory=CompletionSettings)
+    azimuth: AzimuthSettings = field(default_factory=AzimuthSettings)
+    surface_index: SurfaceIndexSettings = field(default_factory=SurfaceIndexSettings)
+    integration: IntegrationSettings = field(default_factory=IntegrationSettings)
+    material: MaterialSettings = field(default_factory=MaterialSettings)
+
+    def validate(self, where: str) -> None:
+        if self.method not in ("paper", "improved"):
+            raise InputError(f"must be 'paper' or 'improved', got {self.method!r}", field=f"{where}.method")
+        for stage in RECONSTRUCTION_STAGES:
+            getattr(self, stage).validate(f"{where}.{stage}")
+
+    def updated(self, **settings: Any) -> "Reconstruction":
+        """A copy with settings replaced by name, whatever stage table holds them
+        (``cfg.updated(cue_level_pooled=True, prior_weight=1e-3)``; ``method`` too)."""
+        unknown = sorted(set(settings) - set(_STAGE_OF) - {"method"})
+        if unknown:
+            raise TypeError(f"unknown reconstruction setting(s): {', '.join(unknown)}")
+        groups: dict[str, dict[str, Any]] = {}
+        for name, value in settings.items():
+            if name != "method":
+                groups.setdefault(_STAGE_OF[name], {})[name] = value
+        changes: dict[str, Any] = {stage: dataclasses.replace(getattr(self, stage), **kw) for stage, kw in groups.items()}
+        if "method" in settings:
+            changes["method"] = settings["method"]
+        return dataclasses.replace(self, **changes)
+
+
+def group_flat_reconstruction(data: dict[str, Any], *, where: str = "reconstruction") -> dict[str, Any]:
+    """A ``[reconstruction]`` table with its settings moved into the stage tables.
+
+    Camera files written before the grouping hold every setting flat under ``[reconstruction]``; they
+    are read still, with a deprecation note (``FutureWarning``, once per file read); a flat key replaces
+    the same setting of its stage table (a scene's flat ``[camera.reconstruction]`` override of a
+    preset). Keys that are neither a setting nor a stage table are left for the strict reader to name.
+    """
+    flat = {k: v for k, v in data.items() if k in _STAGE_OF}
+    if not flat:
+        return data
+    import warnings
+
+    warnings.warn(f"{where}: flat settings are deprecated; write them in the stage tables "
+                  f"[reconstruction.cue], [reconstruction.segmentation], ... (em3d camera prints the layout)", FutureWarning, stacklevel=3)
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items() if k not in flat}
+    for name, value in flat.items():
+        stage = out.setdefault(_STAGE_OF[name], {})
+        if isinstance(stage, dict):
+            stage[name] = value
+    return out
 
 
 @dataclass(frozen=True)
@@ -397,6 +506,9 @@ def depth_from_angle(angle_rad: np.ndarray | float, cal: Calibration, *, wrapped
 # ------------------------------------------------------------------------------------- TOML I/O
 def camera_from_dict(data: dict[str, Any], *, path: str | Path | None = None) -> Camera:
     """Build and validate a :class:`Camera` from parsed TOML; errors name ``path`` and the field."""
+    if isinstance(data, dict) and isinstance(data.get("reconstruction"), dict):
+        data = {**data, "reconstruction": group_flat_reconstruction(
+            data["reconstruction"], where=f"{path}: [reconstruction]" if path is not None else "[reconstruction]")}
     try:
         cam = dataclass_from_dict(Camera, data, "")
         cam.validate()

@@ -302,7 +302,7 @@ def cepstrum_rotation_batch(patches: np.ndarray, *, sep_min_px: float, sep_max_p
     with ``P_pair`` the smoothed cepstrum at the pair and ``P_other`` the largest smoothed value in
     the ring outside discs of radius ``exclusion_px`` around +d and -d. It is 0 when a competing
     peak is as strong as the pair (no texture, or ambiguous), and tends to 1 for a clean pair.
-    Windows below a threshold (``Reconstruction.confidence_threshold``, chosen from simulated
+    Windows below a threshold (``CueSettings.confidence_threshold``, chosen from simulated
     data) are voids of the raw depth map.
     """
     x = np.asarray(patches, dtype=np.float32)

@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-from em3d_core.camera import Calibration, Camera, Reconstruction, depth_from_angle
+from em3d_core.camera import Calibration, Camera, CueSettings, depth_from_angle
 from em3d_core.cepstrum import cepstrum_rotation_batch, pool_neighbours, power_spectra
 from em3d_core.runtime import SharedWork, map_parallel
 
@@ -41,7 +41,7 @@ class DepthCue:
     raw_depth_m : (gv, gu) depth of every window regardless of confidence (NaN outside the span).
     confidence : (gv, gu) cepstrum confidence in [0, 1] (:func:`em3d_core.cepstrum.cepstrum_rotation_batch`).
     texture_snr : (gv, gu) texture-to-noise variance ratio of each window (:func:`texture_snr`);
-        windows below ``Reconstruction.min_texture_snr`` are voids whatever their confidence.
+        windows below ``CueSettings.min_texture_snr`` are voids whatever their confidence.
     angle_rad : (gv, gu) DH rotation angle in [0, pi).
     separation_px : (gv, gu) lobe separation (pixels).
     centres_v, centres_u : (gv,), (gu,) window centres in frame pixel coordinates (row, col).
@@ -186,13 +186,13 @@ def texture_snr_grid(img: np.ndarray, starts_v: np.ndarray, starts_u: np.ndarray
     return np.where(var_noise > 0, snr, np.inf)
 
 
-def _ring(cal: Calibration, settings: Reconstruction) -> tuple[float, float]:
+def _ring(cal: Calibration, settings: CueSettings) -> tuple[float, float]:
     sep = float(cal.lobe_separation_px)
     return settings.ring_min_factor * sep, settings.ring_max_factor * sep
 
 
 def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float = 0.5,
-                      counts_8bit: bool = False, settings: Reconstruction | None = None,
+                      counts_8bit: bool = False, settings: CueSettings | None = None,
                       workers: int | None = None, pool: bool = False,
                       share: Callable[[SharedWork], None] | None = None) -> DepthCue:
     """Raw depth map from the cepstrum of overlapping windows of ``intensity``.
@@ -203,13 +203,13 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
         Polarization-free intensity at sensor resolution (e.g. :func:`s0_sliding_sum`).
     camera : Camera
         Needs ``calibration`` (rotation -> depth, lobe separation for the ring) and the
-        ``reconstruction`` settings (window, stride, ring factors, smoothing, threshold).
+        ``reconstruction.cue`` settings (window, stride, ring factors, smoothing, threshold).
     offset_px : float
         Position of ``intensity[0, 0]`` in frame pixel coordinates (0.5 for the sliding 2x2 sum).
     counts_8bit : bool
         The frame is an 8-bit frame of a deeper sensor (for the noise model of :func:`texture_snr`).
-    settings : Reconstruction, optional
-        Overrides ``camera.reconstruction``.
+    settings : CueSettings, optional
+        Overrides ``camera.reconstruction.cue``.
     workers : int, optional
         Threads (each window batch runs on one thread with single-threaded FFTs); default:
         :func:`em3d_core.runtime.max_threads` (one per core).
@@ -228,7 +228,7 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
     """
     if camera.calibration is None:
         raise ValueError("the camera has no [calibration]; run `em3d psf` or use a calibrated camera file")
-    cfg = settings or camera.reconstruction
+    cfg = settings or camera.reconstruction.cue
     cal = camera.calibration
     img = np.asarray(intensity, dtype=np.float32)
     win, stride = int(cfg.window_px), int(cfg.stride_px)

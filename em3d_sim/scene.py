@@ -147,7 +147,7 @@ class Scene:
             if {"optics", "illumination"} & set(self.camera.overrides):
                 data.pop("calibration", None)   # the preset's calibration describes other optics
             for section, values in self.camera.overrides.items():
-                data.setdefault(section, {}).update(values)
+                _merge_into(data.setdefault(section, {}), values)
             if "sensor" in self.camera.overrides and "roi" not in self.camera.overrides["sensor"]:
                 s = data["sensor"]
                 s["roi"] = [0, 0, s["width_px"], s["height_px"]]
@@ -338,3 +338,13 @@ def _object(d: Any, index: int, base_dir: Path, library: dict[str, Material]) ->
             raise InputError(f"unknown units {units!r}; choose one of {', '.join(MESH_UNITS)}", field=f"{key}.units")
         kw["units"] = units
     return SceneObject(**kw)
+
+
+def _merge_into(base: dict[str, Any], changes: dict[str, Any]) -> None:
+    """``base.update(changes)``, recursing into tables both hold (``[camera.reconstruction.cue]``
+    changes some settings of the preset's cue table and keeps the others)."""
+    for k, v in changes.items():
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            _merge_into(base[k], v)
+        else:
+            base[k] = v

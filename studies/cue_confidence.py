@@ -182,7 +182,7 @@ def cue_window_errors(raw: np.ndarray, camera: Camera, truth: Truth, *, settings
     z_window, clean = window_truth(truth, plain, max_depth_spread=settings.max_depth_spread)
     out = {}
     for name, cue in (("plain", plain), ("pooled", pooled)):
-        sel = clean & (cue.texture_snr >= camera.reconstruction.min_texture_snr)
+        sel = clean & (cue.texture_snr >= camera.reconstruction.cue.min_texture_snr)
         with np.errstate(invalid="ignore"):
             err = cue.raw_depth_m / z_window - 1.0
         out[name] = {"error": err[sel], "confidence": cue.confidence[sel], "z_true": z_window[sel]}
@@ -205,9 +205,9 @@ def summarize(windows: dict[str, np.ndarray], camera_threshold: float, settings:
 def study_figure(path: Path, windows: dict[str, dict[str, np.ndarray]], summary: dict[str, Any],
                  camera_threshold: float) -> None:
     """|e| against confidence (both cues), outliers/kept share against the threshold, bias against depth."""
-    from benchmark.figures import _plt, _save
+    from benchmark.figures import pyplot, save_figure
 
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
     colours = {"plain": "tab:blue", "pooled": "tab:orange"}
     for name, w in windows.items():
@@ -242,7 +242,7 @@ def study_figure(path: Path, windows: dict[str, dict[str, np.ndarray]], summary:
     for a in ax:
         a.legend(fontsize=7)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def format_summary(name: str, s: dict[str, Any], camera_threshold: float, settings: StudySettings) -> str:
@@ -295,7 +295,7 @@ def run_study(suite_name: str, runs: list, out: Path, *, settings: StudySettings
         sim_dir, cached, _, key = simulate_cached(run, default_cache_dir())
         raw, camera, truth = read_raw(sim_dir / "raw.png"), load_camera(sim_dir / "camera.toml"), load_truth(sim_dir)
         if threshold is None:
-            threshold = float(camera.reconstruction.confidence_threshold)
+            threshold = float(camera.reconstruction.cue.confidence_threshold)
         counts = {}
         for name, w in cue_window_errors(raw, camera, truth, settings=settings).items():
             windows[name].append(w)

@@ -199,19 +199,19 @@ def sphere_case(setup: BoundSetup, n_true: float) -> SphereCase:
     if not seg.any():
         raise InputError("the sphere is not in the sensor window", field="--radius")
     # the cue's windows over the sliding 2x2 sum of the frame (centres at start + (win - 1)/2 + 0.5)
-    win, stride = int(cfg.window_px), int(cfg.stride_px)
+    win, stride = int(cfg.cue.window_px), int(cfg.cue.stride_px)
     cen = (win - 1) / 2 + 0.5
     cv, cu = window_starts(h - 1, win, stride) + cen, window_starts(w - 1, win, stride) + cen
     empty = np.zeros((cv.size, cu.size))
     cue = DepthCue(depth_m=empty, raw_depth_m=empty, confidence=empty, texture_snr=empty, angle_rad=empty,
                    separation_px=empty, centres_v=cv, centres_u=cu, window_px=win, stride_px=stride,
-                   threshold=float(cfg.confidence_threshold), pooled=False)
+                   threshold=float(cfg.cue.confidence_threshold), pooled=False)
     gi, gj = np.nonzero(inside_cells(seg, cue, b))
     if gi.size < 6:
         raise InputError(f"only {gi.size} cue windows lie on the sphere (need 6): a larger radius or a "
                          "closer sphere", field="--radius")
     # the solve grid, its cells wholly in the segment, the limb band eroded (as relief_index)
-    d = max(int(cfg.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / RELIEF_MAX_CELLS))))
+    d = max(int(cfg.integration.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / RELIEF_MAX_CELLS))))
     seg_s = block_mean(seg.astype(float), d) > 0.99
     sep = camera.calibration.lobe_separation_px if camera.calibration is not None else 0.0
     core = ndimage.binary_erosion(seg_s, iterations=max(1, int(round(0.5 * sep / (b * d)))))
@@ -228,7 +228,7 @@ def sphere_case(setup: BoundSetup, n_true: float) -> SphereCase:
     rv, ru = (cv[gi] - off) / (b * d), (cu[gj] - off) / (b * d)
     avg = window_average_matrix(rv, ru, seg_s.shape, window_px=win, spacing_px=b * d)
     make = polarization_relief(dolp, phi, seg_s, xs, ys, rays_s, f_s, avg,
-                               weights=grazing_weights(np.cos(zenith_from_dolp_diffuse(dolp, cfg.initial_ns))))
+                               weights=grazing_weights(np.cos(zenith_from_dolp_diffuse(dolp, cfg.surface_index.initial_ns))))
     # the truth the windows would read: log of the window-averaged depth, the surface extended past
     # the integrated cells by the nearest one (as the relief is)
     _, (iy, ix) = ndimage.distance_transform_edt(~seg_s, return_indices=True)
@@ -291,7 +291,7 @@ def index_bound(case: SphereCase, *, sigma_window: float | None = None, valid_sh
     jac = relief_jacobian(case, dn=dn)
     jc = jac - jac.mean()
     k_used = share * case.windows
-    corr = window_correlation(cfg.window_px, cfg.stride_px) if correlation is None else float(correlation)
+    corr = window_correlation(cfg.cue.window_px, cfg.cue.stride_px) if correlation is None else float(correlation)
     k_eff = k_used / corr
     info = k_eff * float(np.mean(jc * jc))
     sigma_n = sw / np.sqrt(info) if info > 0 else float("inf")
@@ -381,8 +381,8 @@ def main(argv: list[str] | None = None) -> int:
         write_json(a.out, {
             "settings": {"radius_m": a.radius, "front_m": a.front, "n": a.n, "sigma_window": a.sigma_window,
                          "valid_share": a.valid_share, "size_px": size if size is not None else "full",
-                         "window_px": cfg.window_px, "stride_px": cfg.stride_px,
-                         "window_correlation": window_correlation(cfg.window_px, cfg.stride_px),
+                         "window_px": cfg.cue.window_px, "stride_px": cfg.cue.stride_px,
+                         "window_correlation": window_correlation(cfg.cue.window_px, cfg.cue.stride_px),
                          "dn": DN, "binning": 2, "camera": "em3d-prototype",
                          "weights": "plain squared Hann (no texture energy)"},
             "rows": [r.to_dict() for r in rows]})

@@ -160,7 +160,7 @@ def measure(sim_dir: Path, n_true: float, *, camera_changes: dict[str, Any] | No
 
     cam = load_camera(sim_dir / "camera.toml")
     if camera_changes:
-        cam = dataclasses.replace(cam, reconstruction=dataclasses.replace(cam.reconstruction, **camera_changes))
+        cam = dataclasses.replace(cam, reconstruction=cam.reconstruction.updated(**camera_changes))
     truth = read_exr(sim_dir / "truth.exr", required=("Z", "mask"))
     t = time.perf_counter()
     res = reconstruct(read_raw(sim_dir / "raw.png"), cam, method="improved")

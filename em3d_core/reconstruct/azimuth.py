@@ -120,7 +120,7 @@ def improved_azimuth(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, com
     # the joint solves (the largest segment, label 1, first: its solve is the longest) beside the
     # depth-referenced families, which only the segments without a joint solve need
     joint_jobs = [(lambda k=k: joint_segment(k, labels, aolp, dolp, coarse, cue, camera, b, cfg))
-                  for k in members] if cfg.joint_azimuth else []
+                  for k in members] if cfg.azimuth.joint_azimuth else []
     done = map_parallel(lambda job: job(),
                         joint_jobs[:1] + [lambda: depth_reference(aolp, dolp, labels, completed, camera, b, cfg,
                                                                   cue.stride_px, vec, members)] + joint_jobs[1:])
@@ -184,7 +184,7 @@ def depth_reference(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, comp
         if k not in members:
             continue
         seg_c = block_share(labels == k, c) > 0.5
-        wfam = np.where(seg_c & (dolp_c > cfg.min_dolp), np.sin(np.nan_to_num(td_c)) ** 2, 0.0)
+        wfam = np.where(seg_c & (dolp_c > cfg.polarimetry.min_dolp), np.sin(np.nan_to_num(td_c)) ** 2, 0.0)
         families[k] = choose_family(aolp_c, pd_c, wfam)
         seg_cs[k] = seg_c
     return DepthReference(c, td_c, pd_c, families, seg_cs, sigma_ref=max(1.5, stride_px / (b * c)),
@@ -269,7 +269,7 @@ def joint_segment(k: int, labels: np.ndarray, aolp: np.ndarray, dolp: np.ndarray
     h, w = labels.shape
     seg = (labels == k) & np.isfinite(dolp) & np.isfinite(aolp)
     gi, gj, zc = prior_windows(seg, cue, b, cfg)
-    if zc.size < cfg.min_joint_windows:
+    if zc.size < cfg.azimuth.min_joint_windows:
         return None
 
     def grid(d: int):
@@ -280,19 +280,19 @@ def joint_segment(k: int, labels: np.ndarray, aolp: np.ndarray, dolp: np.ndarray
         off = (b * d - 1) / 2
         noise = dolp_noise_floor(dolp_s, seg_s)
         # optical blur of the polarization: half the DH lobe separation and the Stokes smoothing
-        blur = (0.5 * camera.calibration.lobe_separation_px + 2 * b * cfg.stokes_sigma_px) / (b * d) + 1
+        blur = (0.5 * camera.calibration.lobe_separation_px + 2 * b * cfg.polarimetry.stokes_sigma_px) / (b * d) + 1
         return seg_s, dolp_s, aolp_s, noise, dict(
-            x=xs, y=ys, focal_px=f_s, n_s=cfg.initial_ns,
+            x=xs, y=ys, focal_px=f_s, n_s=cfg.surface_index.initial_ns,
             prior_rc=((cue.centres_v[gi] - off) / (b * d), (cue.centres_u[gj] - off) / (b * d)),
-            prior_log_depth=np.log(zc), prior_weight=np.full(zc.size, 1.0 / cfg.cue_sigma_rel ** 2),
-            sign_smoothness=cfg.sign_smoothness, convexity_weight=cfg.convexity_weight,
-            contour_weight=cfg.contour_weight, blur_px=blur, dolp_noise=noise)
+            prior_log_depth=np.log(zc), prior_weight=np.full(zc.size, 1.0 / cfg.cue.cue_sigma_rel ** 2),
+            sign_smoothness=cfg.azimuth.sign_smoothness, convexity_weight=cfg.azimuth.convexity_weight,
+            contour_weight=cfg.azimuth.contour_weight, blur_px=blur, dolp_noise=noise)
 
     # the family, on a coarser grid: the one whose signed normals integrate (a wrong family's
     # field has no potential); a plane's or a cylinder's field integrates in both families,
     # there the prior's misfit, in units of the cue's variance, tells them apart
-    d = max(int(cfg.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / cfg.joint_max_unknowns))))
-    d_f = max(d, int(np.ceil(np.sqrt(seg.sum() / cfg.joint_family_unknowns))))
+    d = max(int(cfg.integration.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / cfg.azimuth.joint_max_unknowns))))
+    d_f = max(d, int(np.ceil(np.sqrt(seg.sum() / cfg.azimuth.joint_family_unknowns))))
     seg_s, dolp_s, aolp_s, noise, opts = grid(d_f)
     if seg_s.sum() < 16:
         return None
@@ -302,7 +302,7 @@ def joint_segment(k: int, labels: np.ndarray, aolp: np.ndarray, dolp: np.ndarray
     for fam, r in zip(fams, map_parallel(
             lambda f: solve_signed_depth(seg_s, dolp_s, aolp_s + (np.pi / 2 if f == "specular" else 0.0), **opts),
             list(fams))):
-        cost[fam] = r.integrability + r.misfit / cfg.cue_sigma_rel ** 2
+        cost[fam] = r.integrability + r.misfit / cfg.cue.cue_sigma_rel ** 2
     # diffuse (the paper's single model) unless specular fits decisively better
     fam = "specular" if cost["specular"] < RELIEF_DECISIVE * cost["diffuse"] else "diffuse"
     other = cost["specular" if fam == "diffuse" else "diffuse"]
@@ -316,7 +316,7 @@ def joint_segment(k: int, labels: np.ndarray, aolp: np.ndarray, dolp: np.ndarray
     # patch of noise -- around a frontal apex -- follows its reliable surroundings)
     good = seg_s & np.isfinite(res.sign)
     hard = np.where(np.nan_to_num(res.sign) >= 0, 1.0, -1.0)
-    tan_t = np.tan(np.minimum(zenith_from_dolp_diffuse(np.clip(np.nan_to_num(dolp_s), 0, 1), cfg.initial_ns),
+    tan_t = np.tan(np.minimum(zenith_from_dolp_diffuse(np.clip(np.nan_to_num(dolp_s), 0, 1), cfg.surface_index.initial_ns),
                               np.radians(80.0)))
     gx_s = np.where(good, hard * tan_t * np.cos(phi0_s), 0.0)
     gy_s = np.where(good, hard * tan_t * np.sin(phi0_s), 0.0)

@@ -55,20 +55,20 @@ def _complete_one(k: int, completed: np.ndarray, labels: np.ndarray, region_cell
         if np.any(inside & region_cells & cue.valid):                # (else: windows centred on it)
             vals = np.where(inside, vals, np.nan)
         vals = reject_outliers(vals, region_cells)
-        vals = reject_far_from_median(np.where(region_cells, vals, np.nan), rel_floor=cfg.cue_sigma_rel)
+        vals = reject_far_from_median(np.where(region_cells, vals, np.nan), rel_floor=cfg.cue.cue_sigma_rel)
     vals = np.where(region_cells, vals, np.nan)
     n = int(np.isfinite(vals).sum())
     if n == 0:
         # no window above the threshold (very weak texture): rather than no depth at all, the
         # median of the segment's most confident textured windows (within 85 % of the best)
         # as a constant depth; flagged by raw_depth_windows = 0 in the result
-        cand = region_cells & np.isfinite(cue.raw_depth_m) & (cue.texture_snr >= cfg.min_texture_snr)
+        cand = region_cells & np.isfinite(cue.raw_depth_m) & (cue.texture_snr >= cfg.cue.min_texture_snr)
         if not cand.any():
             return 0
         top = cue.confidence >= 0.85 * np.max(cue.confidence[cand])
         completed[seg] = float(np.median(cue.raw_depth_m[cand & top]))
         return 0
-    filled = complete_depth(vals, region_cells, sigma=cfg.completion_sigma_px)
+    filled = complete_depth(vals, region_cells, sigma=cfg.completion.completion_sigma_px)
     # extend beyond the segment's cells (nearest) so that interpolation at its border stays its own
     ok = np.isfinite(filled)
     _, (iy, ix) = ndimage.distance_transform_edt(~ok, return_indices=True)

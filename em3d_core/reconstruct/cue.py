@@ -51,9 +51,9 @@ def rescue_sparse_segments(cue: DepthCue, regions: list[np.ndarray], cfg: Recons
     and :func:`em3d_core.completion.rescue_agreeing` adds the windows of confidence
     ``>= cue_rescue_floor`` that agree with a neighbour. Elsewhere the threshold alone decides.
     """
-    usable = (cue.texture_snr >= cfg.min_texture_snr) & np.isfinite(cue.raw_depth_m)
-    rescued = rescue_agreeing(cue.raw_depth_m, cue.confidence, usable, threshold=cfg.confidence_threshold,
-                              floor=cfg.cue_rescue_floor, rel_agree=RESCUE_AGREE_REL)
+    usable = (cue.texture_snr >= cfg.cue.min_texture_snr) & np.isfinite(cue.raw_depth_m)
+    rescued = rescue_agreeing(cue.raw_depth_m, cue.confidence, usable, threshold=cfg.cue.confidence_threshold,
+                              floor=cfg.cue.cue_rescue_floor, rel_agree=RESCUE_AGREE_REL)
     depth = cue.depth_m.copy()
     for region in regions:
         if np.sum(region & cue.valid) < RESCUE_BELOW_SHARE * np.sum(region & usable):
@@ -71,7 +71,7 @@ def prior_windows(seg: np.ndarray, cue: DepthCue, b: int, cfg: Reconstruction
     """
     inside = inside_cells(seg, cue, b)
     vals = reject_outliers(np.where(inside & cue.valid, cue.depth_m, np.nan), inside)
-    vals = reject_far_from_median(vals, rel_floor=cfg.cue_sigma_rel)
+    vals = reject_far_from_median(vals, rel_floor=cfg.cue.cue_sigma_rel)
     gi, gj = np.nonzero(np.isfinite(vals))
     return gi, gj, vals[gi, gj]
 

@@ -73,7 +73,7 @@ def integrate_paper(normals: np.ndarray, completed: np.ndarray, labels: np.ndarr
 def integrate_improved(normals, completed, labels, solvable, camera: Camera, b: int,
                         cfg: Reconstruction, lam: np.ndarray) -> np.ndarray:
     """Weighted least squares of log-depth gradients with the completed depth as prior."""
-    d = max(1, int(cfg.integration_downsample), int(np.ceil(np.sqrt(solvable.sum() / INTEGRATION_MAX_CELLS))))
+    d = max(1, int(cfg.integration.integration_downsample), int(np.ceil(np.sqrt(solvable.sum() / INTEGRATION_MAX_CELLS))))
     h, w = labels.shape
     hs, ws = h // d, w // d
     if d > 1:

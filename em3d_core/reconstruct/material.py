@@ -17,7 +17,7 @@ def segment_results(labels: np.ndarray, depth: np.ndarray, index: SurfaceIndex, 
                     cfg: Reconstruction) -> list[SegmentResult]:
     """One :class:`SegmentResult` per segment label 1..max (``windows``: the cue windows each was
     completed from; ``depth``: the final depth, metres)."""
-    table = load_materials(tolerance=cfg.material_tolerance)
+    table = load_materials(tolerance=cfg.material.material_tolerance)
     out = []
     for k in range(1, int(labels.max()) + 1):
         seg = labels == k

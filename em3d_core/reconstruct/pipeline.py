@@ -136,7 +136,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
 
     pol, (cue, cue_level, t_cue) = map_parallel(lambda branch: branch(), [
         polarimetry_then_cue,
-        lambda: cue_branch(raw, camera, pooled=improved and cfg.cue_level_pooled, share=cue_work.append)])
+        lambda: cue_branch(raw, camera, pooled=improved and cfg.cue.cue_level_pooled, share=cue_work.append)])
     b, shape = pol.binning, pol.dolp.shape
     rv, ru = cell_coords(cue, shape, b)
     clock.lap("polarimetry", pol.polarimetry_s)
@@ -145,7 +145,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     # 3 ------------------------------------------------------ continuity, segmentation
     seg = segment_frame(pol.signal, pol.dolp, pol.s0, pol.continuity, pol.factor, cue, camera, b, cfg,
                         improved=improved, mask=mask, edges=pol.edges)
-    if improved and cfg.cue_rescue_floor > 0:
+    if improved and cfg.cue.cue_rescue_floor > 0:
         cue = rescue_sparse_segments(cue, seg.regions, cfg)
     clock.lap("continuity", clock.since_lap() + pol.continuity_s)
 
@@ -170,7 +170,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     depth = np.full(shape, np.nan)
     solvable = np.isfinite(index.theta) & np.isfinite(index.phi) & np.isfinite(completion.depth)
     if improved and solvable.any():
-        lam = np.broadcast_to(float(cfg.prior_weight), shape)      # (read at the solve grid's cells only)
+        lam = np.broadcast_to(float(cfg.integration.prior_weight), shape)      # (read at the solve grid's cells only)
         depth = integrate_improved(index.normals, completion.depth, seg.labels, solvable, camera, b, cfg, lam)
         if cue_level is not None:
             depth = relevel(depth, seg.labels, cue_level, b, cfg)

@@ -35,9 +35,9 @@ def polarization(raw: np.ndarray, camera: Camera, method: str, cfg: Reconstructi
     if method == "paper":
         pol = polarimetry(raw, camera, method="bilinear")
         dolp, aolp = pol.dolp, pol.aolp
-        if cfg.median_size_px > 1:
-            dolp = ndimage.median_filter(dolp.astype(np.float32), cfg.median_size_px).astype(np.float64)
-            aolp = ndimage.median_filter(aolp.astype(np.float32), cfg.median_size_px).astype(np.float64)
+        if cfg.polarimetry.median_size_px > 1:
+            dolp = ndimage.median_filter(dolp.astype(np.float32), cfg.polarimetry.median_size_px).astype(np.float64)
+            aolp = ndimage.median_filter(aolp.astype(np.float32), cfg.polarimetry.median_size_px).astype(np.float64)
         sat = ndimage.maximum_filter(np.asarray(raw) >= top, size=3)
         return pol.s0, dolp, aolp, 1, sat
     planes = split_mosaic(raw, sensor.mosaic, dtype=np.float32)
@@ -47,8 +47,8 @@ def polarization(raw: np.ndarray, camera: Camera, method: str, cfg: Reconstructi
         planes -= np.float32(dark)
     s = st.correct_extinction(st.stokes_from_intensities(planes), transmission=sensor.polarizer_transmission,
                               extinction_ratio=sensor.extinction_ratio)
-    if cfg.stokes_sigma_px > 0:
-        s = np.stack(map_parallel(lambda c: ndimage.gaussian_filter(c, cfg.stokes_sigma_px), list(s)))
+    if cfg.polarimetry.stokes_sigma_px > 0:
+        s = np.stack(map_parallel(lambda c: ndimage.gaussian_filter(c, cfg.polarimetry.stokes_sigma_px), list(s)))
     dolp = st.dolp(s).astype(np.float64)
     aolp = st.aolp(s).astype(np.float64)
     return s[0].astype(np.float64), dolp, aolp, 2, sat
@@ -87,16 +87,16 @@ def polarization_branch(raw: np.ndarray, camera: Camera, method: str, cfg: Recon
     s0, dolp, aolp, b, sat = polarization(raw, camera, method, cfg)
     shape = dolp.shape
     level = float(np.percentile(s0[::4, ::4], 99.9))
-    signal = (s0 > cfg.dark_fraction * level) & ~sat & np.isfinite(dolp)
+    signal = (s0 > cfg.polarimetry.dark_fraction * level) & ~sat & np.isfinite(dolp)
     # the paper method's depth normals need the full-grid coordinates and rays; the improved method's
     # normals build their rays strip by strip
     x, y, rays = grid_rays(camera, shape, b) if method == "paper" else (None, None, None)
     theta_raw = np.empty(shape)
-    zenith_into(theta_raw, dolp, cfg.initial_ns)
+    zenith_into(theta_raw, dolp, cfg.surface_index.initial_ns)
     t1 = time.perf_counter()
-    factor = max(1, int(round(cfg.dcd_downsample / b)))
-    cont = dolp_continuity(dolp, factor=factor, threshold=cfg.gdolp_threshold,
-                           dcd_threshold=cfg.dcd_threshold_px, valid=signal)
+    factor = max(1, int(round(cfg.segmentation.dcd_downsample / b)))
+    cont = dolp_continuity(dolp, factor=factor, threshold=cfg.segmentation.gdolp_threshold,
+                           dcd_threshold=cfg.segmentation.dcd_threshold_px, valid=signal)
     edge_map = watershed_edges(dolp, s0, signal) if edges else None
     vec = dolp_vector(dolp, aolp) if pol_vec else None
     return PolarBranch(s0, dolp, aolp, b, signal, x, y, rays, theta_raw, cont, factor, edge_map, vec,

@@ -166,7 +166,7 @@ def segment_frame(signal: np.ndarray, dolp: np.ndarray, s0: np.ndarray, continui
     ``depth_jump_rel``) may still cut.
     """
     shape = signal.shape
-    jump = cfg.depth_jump_rel * (3.0 if continuity.continuous else 1.0)
+    jump = cfg.segmentation.depth_jump_rel * (3.0 if continuity.continuous else 1.0)
     markers = depth_markers(cue, shape, b, jump) if (improved and mask is None) else None
     if mask is not None:
         labels = segments_from_mask(resize_mask(mask, shape, camera.frame_shape, b), min_px=1)
@@ -178,17 +178,17 @@ def segment_frame(signal: np.ndarray, dolp: np.ndarray, s0: np.ndarray, continui
                 edges = edges + block_mean(upsample_nearest(continuity.discontinuity, factor, shape), 2)
             mk = markers[::2, ::2]
             lab2 = watershed_segments(mk, edges, block_share(signal, 2) > 0.5,
-                                      min_px=max(1, cfg.min_segment_px // 4))
+                                      min_px=max(1, cfg.segmentation.min_segment_px // 4))
             labels = np.where(signal, upsample_nearest(lab2, 2, shape), 0).astype(np.int32)
         else:
             if not continuity.continuous:
                 edges = edges + upsample_nearest(continuity.discontinuity, factor, shape)
-            labels = watershed_segments(markers, edges, signal, min_px=cfg.min_segment_px)
+            labels = watershed_segments(markers, edges, signal, min_px=cfg.segmentation.min_segment_px)
     elif continuity.continuous:
-        labels = segment(signal, np.zeros(shape, bool), min_px=cfg.min_segment_px)
+        labels = segment(signal, np.zeros(shape, bool), min_px=cfg.segmentation.min_segment_px)
     else:
         barrier = upsample_nearest(continuity.discontinuity, factor, shape)
-        labels = segment(signal, barrier, min_px=cfg.min_segment_px, regrow_px=factor)
+        labels = segment(signal, barrier, min_px=cfg.segmentation.min_segment_px, regrow_px=factor)
     if mask is None:
         labels = merge_segments_without_cue(labels, cue, b)
     # each segment's cue cells: windows centred in it

@@ -45,7 +45,7 @@ class ReliefFit:
     n_s : the fitted index (NaN: too few cue windows); shift (rad) and family : the azimuth hypothesis
     kept (the shift to add to the stage-5 azimuth); margin : best misfit / second best (< 1);
     determined : whether the cue determines n_s (1-sigma uncertainty at most
-    ``Reconstruction.ns_max_sigma``, off the search bounds, and, with ``ns_min_chi2`` > 0, a chi-square
+    ``SurfaceIndexSettings.ns_max_sigma``, off the search bounds, and, with ``ns_min_chi2`` > 0, a chi-square
     rise ``(0.05 / sigma)^2`` of at least that); sigma : that 1-sigma uncertainty.
     """
 
@@ -91,7 +91,7 @@ def relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray, 
     good = inside & cue.valid
     if good.sum() < 6:
         return nan
-    d = max(int(cfg.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / RELIEF_MAX_CELLS))))
+    d = max(int(cfg.integration.integration_downsample), int(np.ceil(np.sqrt(seg.sum() / RELIEF_MAX_CELLS))))
     # normalized Stokes (q, u) averaged before the magnitude, then debiased for noise (the magnitude of
     # noisy components is biased up: a frontal apex would look 20-30 deg steep)
     def stokes_and_direction(bx):
@@ -133,9 +133,9 @@ def relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray, 
     # grazing pixels (limbs) carry huge, unreliable slopes: weights from the zenith at the initial index
     make_relief = polarization_relief(
         dolp_c, np.nan_to_num(phi_s), seg_s, xs, ys, rays_s, f_s, avg,
-        weights=grazing_weights(np.cos(zenith_from_dolp_diffuse(dolp_c, cfg.initial_ns))))
+        weights=grazing_weights(np.cos(zenith_from_dolp_diffuse(dolp_c, cfg.surface_index.initial_ns))))
 
-    scan = np.linspace(cfg.ns_min, cfg.ns_max, 5)
+    scan = np.linspace(cfg.surface_index.ns_min, cfg.surface_index.ns_max, 5)
     results = []
     for shift, fam in hypotheses:
         relief = make_relief(shift)
@@ -150,10 +150,10 @@ def relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray, 
     second = min(others, key=lambda r: r[0]) if others else None
     margin = (float(best[0] / second[0]) if second is not None and second[0] > 0 and np.isfinite(second[0])
               else float("nan"))
-    fit = fit_relief_index(best[3], target, ns_min=cfg.ns_min, ns_max=cfg.ns_max, weights=wts,
+    fit = fit_relief_index(best[3], target, ns_min=cfg.surface_index.ns_min, ns_max=cfg.surface_index.ns_max, weights=wts,
                            correlation=window_correlation(cue.window_px, cue.stride_px),
-                           sigma_max=cfg.ns_max_sigma if cfg.ns_max_sigma > 0 else float("inf"))
-    determined = fit.determined and (cfg.ns_min_chi2 <= 0 or (0.05 / fit.sigma) ** 2 >= cfg.ns_min_chi2)
+                           sigma_max=cfg.surface_index.ns_max_sigma if cfg.surface_index.ns_max_sigma > 0 else float("inf"))
+    determined = fit.determined and (cfg.surface_index.ns_min_chi2 <= 0 or (0.05 / fit.sigma) ** 2 >= cfg.surface_index.ns_min_chi2)
     return ReliefFit(fit.n_s, best[1], best[2], margin, determined, fit.sigma)
 
 
@@ -168,7 +168,7 @@ def stokes_noise(seg: np.ndarray, dolp: np.ndarray, angle: np.ndarray, cfg: Reco
 
     box = tuple(central(sl) for sl in bbox(seg))
     return stokes_noise_sigma(dolp[box] * np.cos(2 * angle[box]), dolp[box] * np.sin(2 * angle[box]), seg[box],
-                              smooth_px=cfg.stokes_sigma_px if b > 1 else 0.0, block=block)
+                              smooth_px=cfg.polarimetry.stokes_sigma_px if b > 1 else 0.0, block=block)
 
 
 def debiased_dolp(dolp: np.ndarray, aolp: np.ndarray, labels: np.ndarray, segments, cfg: Reconstruction,
@@ -243,7 +243,7 @@ def surface_indices(azimuth: Azimuth, labels: np.ndarray, dolp: np.ndarray, aolp
 
     # improved, optionally: the zeniths from the noise-debiased DoLP (the relief fit reads it so)
     dolp_z = (debiased_dolp(dolp, aolp, labels, list(families), cfg, b)
-              if improved and cfg.zenith_debiased_dolp else dolp)
+              if improved and cfg.surface_index.zenith_debiased_dolp else dolp)
     for k in range(1, n_seg + 1):
         seg = labels == k
         if k not in families:
@@ -258,25 +258,25 @@ def surface_indices(azimuth: Azimuth, labels: np.ndarray, dolp: np.ndarray, aolp
                 if not fit.determined:
                     unresolved.add(k)
             else:                        # too few windows on the segment: Eq. S22, weighted
-                sel = seg & s22() & (dolp > cfg.min_dolp)
-                wts = index_sensitivity(dolp[sel], cfg.initial_ns)
-                nk = fit_surface_index(dolp[sel], azimuth.theta_depth[sel], weights=wts, ns_min=cfg.ns_min,
-                                       ns_max=cfg.ns_max, method="bounded", xatol=1e-4)
-                if cfg.ns_max_sigma > 0:     # an index without an uncertainty cannot meet the bound on it
+                sel = seg & s22() & (dolp > cfg.polarimetry.min_dolp)
+                wts = index_sensitivity(dolp[sel], cfg.surface_index.initial_ns)
+                nk = fit_surface_index(dolp[sel], azimuth.theta_depth[sel], weights=wts, ns_min=cfg.surface_index.ns_min,
+                                       ns_max=cfg.surface_index.ns_max, method="bounded", xatol=1e-4)
+                if cfg.surface_index.ns_max_sigma > 0:     # an index without an uncertainty cannot meet the bound on it
                     unresolved.add(k)
             # an index on the search bounds means the cue's relief did not determine it: use and
             # report the assumed index (the paper's initial 1.5), flagged n_s_resolved = false
-            if not np.isfinite(nk) or min(nk - cfg.ns_min, cfg.ns_max - nk) < 0.02:
+            if not np.isfinite(nk) or min(nk - cfg.surface_index.ns_min, cfg.surface_index.ns_max - nk) < 0.02:
                 unresolved.add(k)
         else:
             sel = seg & s22()
-            nk = fit_surface_index(dolp[sel], azimuth.theta_depth[sel], ns_min=cfg.ns_min, ns_max=cfg.ns_max,
+            nk = fit_surface_index(dolp[sel], azimuth.theta_depth[sel], ns_min=cfg.surface_index.ns_min, ns_max=cfg.surface_index.ns_max,
                                    method="grid")
         if not np.isfinite(nk):
-            nk = cfg.initial_ns
-        ns[k] = cfg.initial_ns if k in unresolved else nk
-        n_use = cfg.initial_ns if k in unresolved else nk
-        if dolp_z is dolp and n_use == cfg.initial_ns:
+            nk = cfg.surface_index.initial_ns
+        ns[k] = cfg.surface_index.initial_ns if k in unresolved else nk
+        n_use = cfg.surface_index.initial_ns if k in unresolved else nk
+        if dolp_z is dolp and n_use == cfg.surface_index.initial_ns:
             np.copyto(theta, theta_raw, where=seg)      # stage 1's zeniths are those of the initial index
         else:
             zenith_into(theta, dolp_z, n_use, seg)

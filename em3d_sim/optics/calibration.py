@@ -156,13 +156,13 @@ def calibrate(camera: Camera, stack: PSFStack, *, estimator: str = "lobe_centroi
     cent = centroid_table(kernels, depths, min_radius_px=2.0 * airy_px)
     out = {"lobe_centroid": cent}
     if estimator == "cepstrum" or cepstrum_available():
-        # the depth map's own window, ring and smoothing (camera.reconstruction), where it has them
-        rec = camera.reconstruction
+        # the depth map's own window, ring and smoothing (camera.reconstruction.cue)
+        rec = camera.reconstruction.cue
         sep = float(np.median(cent.separation_px))
-        cep = cepstrum_table(kernels, depths, sep_min_px=getattr(rec, "ring_min_factor", 0.75) * sep,
-                             sep_max_px=getattr(rec, "ring_max_factor", 1.3) * sep,
-                             size_px=int(getattr(rec, "window_px", 128)),
-                             smooth_sigma_px=float(getattr(rec, "cepstrum_smooth_px", 1.0)))
+        cep = cepstrum_table(kernels, depths, sep_min_px=rec.ring_min_factor * sep,
+                             sep_max_px=rec.ring_max_factor * sep,
+                             size_px=int(rec.window_px),
+                             smooth_sigma_px=float(rec.cepstrum_smooth_px))
         # the cepstrum's angle is that of the lobe vector, the same axis as the centroid line: put
         # the unwrapped table on the centroid table's branch so the two are comparable
         out["cepstrum"] = RotationTable(depths, cep.angles_rad + np.pi * np.round(

@@ -37,7 +37,7 @@ def synthetic_camera(shape: tuple[int, int], **recon) -> Camera:
     x0 = (cam.sensor.width_px - w) // 2 // 2 * 2
     y0 = (cam.sensor.height_px - h) // 2 // 2 * 2
     cam = cam.with_roi((x0, y0, w, h))
-    rec = dataclasses.replace(cam.reconstruction, **recon)
+    rec = cam.reconstruction.updated(**recon)
     return dataclasses.replace(cam, calibration=synthetic_calibration(), reconstruction=rec)
 
 

@@ -28,7 +28,10 @@ def test_toml_round_trip(tmp_path):
     (lambda d: d["optics"].__setitem__("focal_lenght_m", 0.03), "optics.focal_lenght_m"),
     (lambda d: d["optics"].__setitem__("focal_length_m", "35mm"), "optics.focal_length_m"),
     (lambda d: d["illumination"].__setitem__("center_wavelength_m", 800.0), "illumination.center_wavelength_m"),
-    (lambda d: d["reconstruction"].__setitem__("cue_rescue_floor", 0.5), "reconstruction.cue_rescue_floor"),
+    (lambda d: d["reconstruction"]["cue"].__setitem__("cue_rescue_floor", 0.5), "reconstruction.cue.cue_rescue_floor"),
+    (lambda d: d["reconstruction"]["surface_index"].__setitem__("ns_min", 1.6), "reconstruction.surface_index.initial_ns"),
+    (lambda d: d["reconstruction"]["cue"].__setitem__("windows_px", 64), "reconstruction.cue.windows_px"),
+    (lambda d: d["reconstruction"].__setitem__("cue", 3), "reconstruction.cue"),
 ])
 def test_bad_fields_name_file_and_field(tmp_path, mutate, field):
     d = camera_to_dict(preset_camera("em3d-prototype"))
@@ -37,6 +40,41 @@ def test_bad_fields_name_file_and_field(tmp_path, mutate, field):
         camera_from_dict(d, path=tmp_path / "cam.toml")
     msg = str(info.value)
     assert str(tmp_path / "cam.toml") in msg and field in msg
+
+
+def test_reconstruction_settings_are_grouped_by_stage():
+    """Each setting lives in its stage's table, the TOML file holds one table per stage, and
+    ``updated`` finds a setting's table by its name."""
+    cfg = preset_camera("em3d-prototype").reconstruction
+    text = camera_to_toml(preset_camera("em3d-prototype"))
+    data = tomllib.loads(text)["reconstruction"]
+    assert {k for k, v in data.items() if isinstance(v, dict)} == {
+        "polarimetry", "cue", "segmentation", "completion", "azimuth", "surface_index", "integration", "material"}
+    assert data["cue"]["window_px"] == cfg.cue.window_px == 96 and data["method"] == "improved"
+    new = cfg.updated(cue_level_pooled=True, prior_weight=1e-3, method="paper")
+    assert new.cue.cue_level_pooled and new.integration.prior_weight == 1e-3 and new.method == "paper"
+    assert new.cue.window_px == cfg.cue.window_px and not cfg.cue.cue_level_pooled
+    with pytest.raises(TypeError, match="unknown reconstruction setting"):
+        cfg.updated(window=64)
+
+
+def test_flat_reconstruction_table_is_read_with_a_deprecation_note(tmp_path):
+    """A camera file written before the grouping (every setting flat under [reconstruction]) gives the
+    same camera as the grouped file, with one FutureWarning naming the file."""
+    cam = preset_camera("em3d-prototype").with_roi((0, 0, 256, 256))
+    d = camera_to_dict(cam)
+    flat = {"method": d["reconstruction"]["method"]}
+    for stage in [k for k, v in d["reconstruction"].items() if isinstance(v, dict)]:
+        flat.update(d["reconstruction"][stage])
+    d["reconstruction"] = flat
+    path = tmp_path / "old.toml"
+    with pytest.warns(FutureWarning, match="old.toml") as caught:
+        got = camera_from_dict(d, path=path)
+    assert len(caught) == 1 and "deprecated" in str(caught[0].message)
+    assert got == cam
+    d["reconstruction"]["window_px"] = -1                  # and a bad flat value names its stage table
+    with pytest.warns(FutureWarning), pytest.raises(InputError, match="reconstruction.cue.window_px"):
+        camera_from_dict(d, path=path)
 
 
 def test_unreadable_camera_file(tmp_path):

@@ -75,8 +75,8 @@ def test_sphere_before_a_wall_is_segmented_and_disambiguated(sphere):
     # n_s from the relief fit: on a 15 mm sphere the cue's per-window noise is of the order of the
     # relief, so the fit's uncertainty (~0.3) is far above ns_max_sigma (0.015): the index is declared
     # undetermined (assumed index, material unknown) rather than claimed
-    assert not seg.n_s_resolved and seg.n_s_sigma > cam.reconstruction.ns_max_sigma
-    assert seg.n_s == cam.reconstruction.initial_ns and seg.material == "unknown"
+    assert not seg.n_s_resolved and seg.n_s_sigma > cam.reconstruction.surface_index.ns_max_sigma
+    assert seg.n_s == cam.reconstruction.surface_index.initial_ns and seg.material == "unknown"
 
 
 def test_small_sphere_index_is_flagged_undetermined_not_wrong(sphere):
@@ -87,12 +87,12 @@ def test_small_sphere_index_is_flagged_undetermined_not_wrong(sphere):
     import dataclasses
 
     cam, sc, _ = sphere
-    strict = dataclasses.replace(cam, reconstruction=dataclasses.replace(cam.reconstruction, ns_max_sigma=0.015))
+    strict = dataclasses.replace(cam, reconstruction=cam.reconstruction.updated(ns_max_sigma=0.015))
     res = reconstruct(sc["raw"], strict, method="improved")
     on_sphere = _on_grid(sc["mask"].astype(float), res.binning) > 0.99
     seg = next(s for s in res.segments if s.label == np.bincount(res.labels[on_sphere]).argmax())
     assert not seg.n_s_resolved
-    assert seg.n_s == cam.reconstruction.initial_ns and seg.material == "unknown"
+    assert seg.n_s == cam.reconstruction.surface_index.initial_ns and seg.material == "unknown"
     assert seg.n_s_sigma > 0.015
 
 
@@ -227,7 +227,7 @@ def test_debiased_dolp_brings_zeniths_to_the_truth(tilt_deg):
 
     cam = synthetic_camera((256, 256))
     sc = plane_scene(cam, z0_m=0.8, tilt_rad=np.radians(tilt_deg), n_s=1.5, rng=np.random.default_rng(5))
-    on = dataclasses.replace(cam, reconstruction=dataclasses.replace(cam.reconstruction, zenith_debiased_dolp=True))
+    on = dataclasses.replace(cam, reconstruction=cam.reconstruction.updated(zenith_debiased_dolp=True))
     plain = reconstruct(sc["raw"], cam, method="improved")
     debiased = reconstruct(sc["raw"], on, method="improved")
     inner = np.zeros(plain.maps["theta"].shape, bool)
@@ -250,7 +250,7 @@ def test_pooled_cue_level_keeps_the_shape_and_sets_a_closer_level(contrast):
     cam = synthetic_camera((384, 384))
     sc = plane_scene(cam, z0_m=0.8, tilt_rad=np.radians(30), n_s=1.55, rng=np.random.default_rng(3),
                      contrast=contrast)
-    on = dataclasses.replace(cam, reconstruction=dataclasses.replace(cam.reconstruction, cue_level_pooled=True))
+    on = dataclasses.replace(cam, reconstruction=cam.reconstruction.updated(cue_level_pooled=True))
     plain = reconstruct(sc["raw"], cam, method="improved")
     pooled = reconstruct(sc["raw"], on, method="improved")
     zt = _on_grid(sc["z"], plain.binning)
@@ -272,7 +272,7 @@ def test_cue_rescue_adds_agreeing_windows_on_a_faint_plane(seed):
 
     cam = synthetic_camera((384, 384))
     sc = plane_scene(cam, z0_m=0.8, tilt_rad=np.radians(20), rng=np.random.default_rng(seed), contrast=0.035)
-    off = dataclasses.replace(cam, reconstruction=dataclasses.replace(cam.reconstruction, cue_rescue_floor=0.0))
+    off = dataclasses.replace(cam, reconstruction=cam.reconstruction.updated(cue_rescue_floor=0.0))
     plain = reconstruct(sc["raw"], off, method="improved")
     rescued = reconstruct(sc["raw"], cam, method="improved")
     new = rescued.cue.valid & ~plain.cue.valid

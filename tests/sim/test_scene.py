@@ -224,3 +224,20 @@ def test_ambient_and_sky_share_one_environment():
     envs = [v for v in d.values() if isinstance(v, dict) and v.get("type") == "constant"]
     assert len(envs) == 1 and envs[0]["radiance"] == pytest.approx(0.3 + 0.2)
     assert any(isinstance(v, dict) and v.get("type") == "directional" for v in d.values())
+
+
+def test_camera_reconstruction_overrides_merge_into_the_preset_stage_tables(tmp_path):
+    """``[camera.reconstruction.cue]`` changes the named settings and keeps the preset's others; a
+    flat ``[camera.reconstruction]`` key (the layout before the grouping) lands in the same table, with a
+    deprecation note."""
+    import pytest
+
+    grouped = load_scene(_write(tmp_path, _scene(camera={"preset": "em3d-prototype", "reconstruction": {
+        "cue": {"confidence_threshold": 0.3}, "integration": {"prior_weight": 1e-3}}}))).build_camera()
+    rec = grouped.reconstruction
+    assert rec.cue.confidence_threshold == 0.3 and rec.integration.prior_weight == 1e-3
+    assert rec.cue.window_px == 96 and rec.cue.cue_rescue_floor == 0.15 and rec.integration.integration_downsample == 2
+    with pytest.warns(FutureWarning, match="deprecated"):
+        flat = load_scene(_write(tmp_path, _scene(camera={"preset": "em3d-prototype", "reconstruction": {
+            "confidence_threshold": 0.3, "prior_weight": 1e-3}}), name="flat.toml")).build_camera()
+    assert flat.reconstruction == rec
