@@ -11,7 +11,8 @@ package with one entry that takes arrays and small dataclasses and returns a dat
    :func:`~.cue.rescue_sparse_segments` in texture-starved segments.
 4. ``completion``     :func:`~.completion.complete_segments` -- each segment's completed depth.
 5. ``disambiguation`` :func:`~.azimuth.paper_azimuth` (Eq. S21) or :func:`~.azimuth.improved_azimuth`.
-6. ``surface_index``  :func:`~.surface_index.surface_indices` -- n_s per segment and the normals.
+6. ``surface_index``  :func:`~.surface_index.paper_surface_index` (Eq. S22) or
+   :func:`~.surface_index.improved_surface_index` (the relief test) -- n_s per segment and the normals.
 7. ``integration``    :func:`~.integration.integrate_paper` (Frankot-Chellappa + Eq. S23) or
    :func:`~.integration.integrate_improved` (+ :func:`~.integration.relevel`).
 8. ``material``       :func:`~.material.segment_results`.
@@ -52,7 +53,7 @@ from em3d_core.reconstruct.material import segment_results
 from em3d_core.reconstruct.polarimetry import PolarBranch, polarization_branch
 from em3d_core.reconstruct.result import STAGES, ReconstructionResult
 from em3d_core.reconstruct.segmentation import segment_frame
-from em3d_core.reconstruct.surface_index import surface_indices
+from em3d_core.reconstruct.surface_index import improved_surface_index, paper_surface_index
 from em3d_core.runtime import SharedWork, map_parallel
 
 __all__ = ["reconstruct"]
@@ -162,8 +163,12 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     clock.lap("disambiguation")
 
     # 6 ------------------------------------------------------ surface index, normals
-    index = surface_indices(azimuth, seg.labels, pol.dolp, pol.aolp, pol.theta_raw, cue, camera, b, cfg,
-                            improved=improved, s0=pol.s0, rv=rv, ru=ru, rays=pol.rays)
+    if improved:
+        index = improved_surface_index(azimuth, seg.labels, pol.dolp, pol.aolp, pol.theta_raw, cue, camera, b, cfg,
+                                       s0=pol.s0, rv=rv, ru=ru)
+    else:
+        index = paper_surface_index(azimuth, seg.labels, pol.dolp, pol.theta_raw, cue, camera, b, cfg, rv=rv, ru=ru,
+                                    rays=pol.rays)
     clock.lap("surface_index")
 
     # 7 ------------------------------------------------------ integration, absolute depth

@@ -34,8 +34,8 @@ from em3d_core.surface_index import (debias_dolp, fit_relief_index, fit_surface_
                                      polarization_relief, relief_misfit, stokes_noise_sigma, window_average_matrix,
                                      window_correlation)
 
-__all__ = ["HYPOTHESES", "RELIEF_MAX_CELLS", "ReliefFit", "SurfaceIndex", "debiased_dolp", "relief_index",
-           "stokes_noise", "surface_indices"]
+__all__ = ["HYPOTHESES", "RELIEF_MAX_CELLS", "ReliefFit", "SurfaceIndex", "debiased_dolp", "improved_surface_index",
+           "paper_surface_index", "relief_index", "stokes_noise"]
 
 
 @dataclass(frozen=True)
@@ -205,81 +205,108 @@ class SurfaceIndex:
     normals: np.ndarray
 
 
-def surface_indices(azimuth: Azimuth, labels: np.ndarray, dolp: np.ndarray, aolp: np.ndarray, theta_raw: np.ndarray,
-                    cue: DepthCue, camera: Camera, b: int, cfg: Reconstruction, *, improved: bool,
-                    s0: np.ndarray | None, rv: np.ndarray, ru: np.ndarray,
-                    rays: np.ndarray | None = None) -> SurfaceIndex:
-    """n_s of every segment with an azimuth, and the normals (stage 6; see the module docstring).
+def paper_surface_index(azimuth: Azimuth, labels: np.ndarray, dolp: np.ndarray, theta_raw: np.ndarray,
+                        cue: DepthCue, camera: Camera, b: int, cfg: Reconstruction, *, rv: np.ndarray,
+                        ru: np.ndarray, rays: np.ndarray | None = None) -> SurfaceIndex:
+    """Eq. S22 per segment with the authors' 0.1/0.01/0.001 grid steps, on the pixels off the segments'
+    borders under a valid cue window, against the completed depth's zeniths; then the normals.
+
+    ``theta_raw``: stage 1's zeniths at ``initial_ns``; ``rv``, ``ru``: the working grid's cue-cell
+    coordinates; ``rays``: the working grid's unit rays.
+    """
+    sc = cfg.surface_index
+    usable = _s22_pixels(labels, cue, azimuth, dolp, rv, ru)
+    ns: dict[int, float] = {}
+    for k in sorted(azimuth.families):
+        sel = (labels == k) & usable()
+        nk = fit_surface_index(dolp[sel], azimuth.theta_depth[sel], ns_min=sc.ns_min, ns_max=sc.ns_max, method="grid")
+        ns[k] = nk if np.isfinite(nk) else sc.initial_ns
+    return _with_normals(ns, {}, set(), dict(azimuth.families), azimuth.phi.copy(), labels, dolp, dolp, theta_raw,
+                         camera, b, cfg, rays)
+
+
+def improved_surface_index(azimuth: Azimuth, labels: np.ndarray, dolp: np.ndarray, aolp: np.ndarray,
+                           theta_raw: np.ndarray, cue: DepthCue, camera: Camera, b: int, cfg: Reconstruction, *,
+                           s0: np.ndarray | None, rv: np.ndarray, ru: np.ndarray) -> SurfaceIndex:
+    """The relief test per segment (:func:`relief_index`; the weighted Eq. S22 where a segment is too
+    small for it), with its azimuth hypotheses applied where no joint solve fixed the azimuth, and
+    each index judged determined or not; then the normals (see the module docstring).
 
     ``theta_raw``: stage 1's zeniths at ``initial_ns``; ``s0``: the working grid's S0 (the relief fit's
-    texture-energy weights); ``rv``, ``ru``: the grid's cue-cell coordinates; ``rays``: the working
-    grid's unit rays if already built (else strip by strip).
+    texture-energy weights); ``rv``, ``ru``: the working grid's cue-cell coordinates.
     """
-    shape = labels.shape
-    n_seg = int(labels.max())
+    sc = cfg.surface_index
     families = dict(azimuth.families)
     phi = azimuth.phi.copy()
-    relief: dict[int, ReliefFit] = {}
-    if improved:
-        # the segments' relief fits are independent: side by side, the largest (label 1) first
-        members = list(families)
-        fits = map_parallel(lambda k: relief_index(k, labels, dolp, azimuth.phi, cue, camera, b, cfg, s0=s0,
-                                                   hypotheses=HYPOTHESES[:1] if k in azimuth.joint else HYPOTHESES),
-                            members)
-        relief = dict(zip(members, fits))
+    # the segments' relief fits are independent: side by side, the largest (label 1) first
+    members = list(families)
+    fits = map_parallel(lambda k: relief_index(k, labels, dolp, azimuth.phi, cue, camera, b, cfg, s0=s0,
+                                               hypotheses=HYPOTHESES[:1] if k in azimuth.joint else HYPOTHESES),
+                        members)
+    relief = dict(zip(members, fits))
+    usable = _s22_pixels(labels, cue, azimuth, dolp, rv, ru)
     ns: dict[int, float] = {}
     sigmas: dict[int, float] = {}
     unresolved: set[int] = set()
-    theta = np.full(shape, np.nan)
-    s22_cache: list[np.ndarray] = []
-
-    def s22() -> np.ndarray:
-        """Pixels usable by Eq. S22 (built once, only where Eq. S22 runs)."""
-        if not s22_cache:
-            edge = ndimage.binary_erosion(labels > 0, iterations=2) if n_seg else np.zeros(shape, bool)
-            cue_valid_px = nearest_cells(cue.valid, rv, ru)
-            s22_cache.append(edge & cue_valid_px & np.isfinite(azimuth.theta_depth) & np.isfinite(dolp))
-        return s22_cache[0]
-
-    # improved, optionally: the zeniths from the noise-debiased DoLP (the relief fit reads it so)
-    dolp_z = (debiased_dolp(dolp, aolp, labels, list(families), cfg, b)
-              if improved and cfg.surface_index.zenith_debiased_dolp else dolp)
-    for k in range(1, n_seg + 1):
+    for k in sorted(families):
         seg = labels == k
-        if k not in families:
-            continue
-        if improved:
-            fit = relief[k]
-            nk, sigmas[k] = fit.n_s, fit.sigma
-            if np.isfinite(nk):
-                if k not in azimuth.joint:       # (the joint solve already fixed the azimuth and family)
-                    phi[seg] = wrap_angle(phi[seg] + fit.shift)
-                    families[k] = (fit.family, fit.margin)
-                if not fit.determined:
-                    unresolved.add(k)
-            else:                        # too few windows on the segment: Eq. S22, weighted
-                sel = seg & s22() & (dolp > cfg.polarimetry.min_dolp)
-                wts = index_sensitivity(dolp[sel], cfg.surface_index.initial_ns)
-                nk = fit_surface_index(dolp[sel], azimuth.theta_depth[sel], weights=wts, ns_min=cfg.surface_index.ns_min,
-                                       ns_max=cfg.surface_index.ns_max, method="bounded", xatol=1e-4)
-                if cfg.surface_index.ns_max_sigma > 0:     # an index without an uncertainty cannot meet the bound on it
-                    unresolved.add(k)
-            # an index on the search bounds means the cue's relief did not determine it: use and
-            # report the assumed index (the paper's initial 1.5), flagged n_s_resolved = false
-            if not np.isfinite(nk) or min(nk - cfg.surface_index.ns_min, cfg.surface_index.ns_max - nk) < 0.02:
+        fit = relief[k]
+        nk, sigmas[k] = fit.n_s, fit.sigma
+        if np.isfinite(nk):
+            if k not in azimuth.joint:       # (the joint solve already fixed the azimuth and family)
+                phi[seg] = wrap_angle(phi[seg] + fit.shift)
+                families[k] = (fit.family, fit.margin)
+            if not fit.determined:
                 unresolved.add(k)
-        else:
-            sel = seg & s22()
-            nk = fit_surface_index(dolp[sel], azimuth.theta_depth[sel], ns_min=cfg.surface_index.ns_min, ns_max=cfg.surface_index.ns_max,
-                                   method="grid")
-        if not np.isfinite(nk):
-            nk = cfg.surface_index.initial_ns
-        ns[k] = cfg.surface_index.initial_ns if k in unresolved else nk
-        n_use = cfg.surface_index.initial_ns if k in unresolved else nk
-        if dolp_z is dolp and n_use == cfg.surface_index.initial_ns:
+        else:                        # too few windows on the segment: Eq. S22, weighted
+            sel = seg & usable() & (dolp > cfg.polarimetry.min_dolp)
+            wts = index_sensitivity(dolp[sel], sc.initial_ns)
+            nk = fit_surface_index(dolp[sel], azimuth.theta_depth[sel], weights=wts, ns_min=sc.ns_min,
+                                   ns_max=sc.ns_max, method="bounded", xatol=1e-4)
+            if sc.ns_max_sigma > 0:     # an index without an uncertainty cannot meet the bound on it
+                unresolved.add(k)
+        # an index on the search bounds means the cue's relief did not determine it: use and
+        # report the assumed index (the paper's initial 1.5), flagged n_s_resolved = false
+        if not np.isfinite(nk) or min(nk - sc.ns_min, sc.ns_max - nk) < 0.02:
+            unresolved.add(k)
+        ns[k] = sc.initial_ns if k in unresolved or not np.isfinite(nk) else nk
+    # optionally the zeniths from the noise-debiased DoLP (the relief fit reads it so)
+    dolp_z = debiased_dolp(dolp, aolp, labels, members, cfg, b) if sc.zenith_debiased_dolp else dolp
+    return _with_normals(ns, sigmas, unresolved, families, phi, labels, dolp_z, dolp, theta_raw, camera, b, cfg)
+
+
+def _s22_pixels(labels: np.ndarray, cue: DepthCue, azimuth: Azimuth, dolp: np.ndarray, rv: np.ndarray,
+                ru: np.ndarray):
+    """A function giving the pixels usable by Eq. S22 -- off the segments' borders (2 px), under a valid
+    cue window, with a depth zenith and a DoLP -- built on its first call only (where Eq. S22 runs)."""
+    cache: list[np.ndarray] = []
+
+    def usable() -> np.ndarray:
+        if not cache:
+            edge = (ndimage.binary_erosion(labels > 0, iterations=2) if labels.max() > 0
+                    else np.zeros(labels.shape, bool))
+            cue_valid_px = nearest_cells(cue.valid, rv, ru)
+            cache.append(edge & cue_valid_px & np.isfinite(azimuth.theta_depth) & np.isfinite(dolp))
+        return cache[0]
+
+    return usable
+
+
+def _with_normals(ns: dict[int, float], sigmas: dict[int, float], unresolved: set[int],
+                  families: dict[int, tuple[str, float]], phi: np.ndarray, labels: np.ndarray, dolp_z: np.ndarray,
+                  dolp: np.ndarray, theta_raw: np.ndarray, camera: Camera, b: int, cfg: Reconstruction,
+                  rays: np.ndarray | None = None) -> SurfaceIndex:
+    """The :class:`SurfaceIndex` of the indices ``ns``: each segment's zeniths from ``dolp_z`` at its
+    index (stage 1's ``theta_raw`` where that is the initial index of the undebiased DoLP) and the
+    normals of (theta, phi) about each pixel's ray (``rays``, or built strip by strip)."""
+    shape = labels.shape
+    theta = np.full(shape, np.nan)
+    for k in sorted(ns):
+        seg = labels == k
+        if dolp_z is dolp and ns[k] == cfg.surface_index.initial_ns:
             np.copyto(theta, theta_raw, where=seg)      # stage 1's zeniths are those of the initial index
         else:
-            zenith_into(theta, dolp_z, n_use, seg)
+            zenith_into(theta, dolp_z, ns[k], seg)
     normals = normals_about_rays(theta, phi, rays if rays is not None else
                                  (lambda rows: grid_rays(camera, shape, b, rows=rows)[2]))
     have = np.isfinite(theta) & np.isfinite(phi)
