@@ -166,3 +166,45 @@ def plane_scene(camera: Camera, *, z0_m: float, tilt_rad: float, n_s: float = 1.
     blurred = np.stack([blur_by_depth(s, z) for s in stokes])
     raw = raw_from_stokes(blurred, camera, peak_counts=peak_counts, rng=rng)
     return {"raw": raw, "z": z, "normals": np.array(n), "mask": np.ones(z.shape, bool)}
+
+
+def tilted_plane_normal(tilt_rad: float, azimuth_rad: float) -> np.ndarray:
+    """Unit normal (toward the camera) of a plane tilted by ``tilt_rad`` from fronto-parallel, its
+    orthographic azimuth ``azimuth_rad`` (from +x toward +y)."""
+    return np.array([np.sin(tilt_rad) * np.cos(azimuth_rad), np.sin(tilt_rad) * np.sin(azimuth_rad),
+                     -np.cos(tilt_rad)])
+
+
+def plane_depth(normal: np.ndarray, z0_m: float, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Depth (m) along the rays (x, y, 1) of the plane through (0, 0, z0) with ``normal``."""
+    return normal[2] * z0_m / (normal[0] * x + normal[1] * y + normal[2])
+
+
+def cue_windows(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (rows, cols; frame pixels) of the depth cue's windows on ``camera``'s frame, as the cue
+    places them: windows of ``window_px`` every ``stride_px`` on the (H - 1, W - 1) sliding 2 x 2 sum,
+    centred, the sum's sample (i, j) at frame pixel (i + 0.5, j + 0.5)."""
+    cfg = camera.reconstruction.cue
+    win, stride = cfg.window_px, cfg.stride_px
+    centres = []
+    for n in camera.frame_shape:
+        count = (n - 1 - win) // stride + 1
+        first = ((n - 1 - win) - (count - 1) * stride) // 2
+        centres.append(first + stride * np.arange(count) + (win - 1) / 2 + 0.5)
+    return centres[0], centres[1]
+
+
+def synthetic_cue(camera: Camera, depth_m: np.ndarray, *, raw_depth_m: np.ndarray | None = None,
+                  confidence: np.ndarray | float = 1.0, texture_snr: np.ndarray | float = 10.0):
+    """A :class:`em3d_core.depth_cue.DepthCue` on ``camera``'s window grid (:func:`cue_windows`) with
+    the given depths (NaN = void), raw depths (default: ``depth_m``), confidences and texture SNRs."""
+    from em3d_core.depth_cue import DepthCue
+    cv, cu = cue_windows(camera)
+    depth_m = np.asarray(depth_m, dtype=np.float64)
+    assert depth_m.shape == (cv.size, cu.size), (depth_m.shape, (cv.size, cu.size))
+    full = np.ones(depth_m.shape)
+    cfg = camera.reconstruction.cue
+    return DepthCue(depth_m=depth_m, raw_depth_m=depth_m.copy() if raw_depth_m is None else np.asarray(raw_depth_m, float),
+                    confidence=confidence * full, texture_snr=texture_snr * full, angle_rad=0 * full,
+                    separation_px=SEP_PX * full, centres_v=cv, centres_u=cu, window_px=cfg.window_px,
+                    stride_px=cfg.stride_px, threshold=cfg.confidence_threshold)
