@@ -182,16 +182,12 @@ def plane_depth(normal: np.ndarray, z0_m: float, x: np.ndarray, y: np.ndarray) -
 
 def cue_windows(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     """Centres (rows, cols; frame pixels) of the depth cue's windows on ``camera``'s frame, as the cue
-    places them: windows of ``window_px`` every ``stride_px`` on the (H - 1, W - 1) sliding 2 x 2 sum,
-    centred, the sum's sample (i, j) at frame pixel (i + 0.5, j + 0.5)."""
+    places them: windows of ``window_px`` every ``stride_px`` on the (H - 1, W - 1) sliding 2 x 2 sum
+    (:func:`em3d_core.depth_cue.window_starts`), the sum's sample (i, j) at frame pixel (i + 0.5, j + 0.5)."""
+    from em3d_core.depth_cue import window_starts
     cfg = camera.reconstruction.cue
     win, stride = cfg.window_px, cfg.stride_px
-    centres = []
-    for n in camera.frame_shape:
-        count = (n - 1 - win) // stride + 1
-        first = ((n - 1 - win) - (count - 1) * stride) // 2
-        centres.append(first + stride * np.arange(count) + (win - 1) / 2 + 0.5)
-    return centres[0], centres[1]
+    return tuple(window_starts(n - 1, win, stride) + (win - 1) / 2 + 0.5 for n in camera.frame_shape)
 
 
 def synthetic_cue(camera: Camera, depth_m: np.ndarray, *, raw_depth_m: np.ndarray | None = None,
