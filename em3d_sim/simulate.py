@@ -212,7 +212,7 @@ def simulate_scene(scene: str | Path | Scene, out_dir: str | Path, *, seed: int 
     write_exr(out / "truth.exr", truth, attributes={"em3d": "truth"})
     write_exr(out / "stokes.exr", {"S0": s_ideal[0], "S1": s_ideal[1], "S2": s_ideal[2],
                                    "S0_blur": s_blur[0], "S1_blur": s_blur[1], "S2_blur": s_blur[2]},
-              attributes={"em3d": "stokes", "frame": "DESIGN.md: AoLP from +u toward +v"})
+              attributes={"em3d": "stokes", "frame": "docs/design.md: AoLP from +u toward +v"})
     timings["write_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t_start
     meta["timings"] = timings
