@@ -17,7 +17,9 @@ from benchmark.suites import load_suite
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("mitsuba") is None, reason="the benchmark simulates: needs em3d[sim]")
 
 
-def test_quick_suite_passes_its_gates(tmp_path):
+def test_quick_suite_passes_its_gates(tmp_path, psf_stack):
+    """(``psf_stack``: the shared session fixture builds the PSF cache once, before the two job
+    processes would each build it.)"""
     from em3d_core.cli import main
 
     suite = load_suite("quick")
