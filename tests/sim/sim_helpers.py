@@ -1,9 +1,14 @@
 """Helpers shared by the simulator tests (engineer C's area): small virtual cameras, synthetic PSFs."""
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from em3d_sim.optics.stack import PSFStack
 
@@ -30,3 +35,34 @@ def small_camera_table(width: int = 128, height: int = 96, *, focal_length_m: fl
     """``[camera]`` table of a small virtual sensor with a short lens (wide field, true pitch)."""
     return {"preset": "em3d-prototype", "sensor": {"width_px": width, "height_px": height},
             "optics": {"focal_length_m": focal_length_m, "focus_distance_m": 1.0}}
+
+
+def wait_for_records(proc: subprocess.Popen, out: Path, count: int, timeout_s: float = 240.0) -> int:
+    """Wait until the dataset at ``out`` has ``count`` manifest lines (returns how many); fails the test
+    when ``proc`` (a running ``generate``) ends first or the time runs out."""
+    from em3d_sim.dataset.manifest import Manifest
+
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        n = len(list(Manifest(out).lines()))
+        if n >= count:
+            return n
+        if proc.poll() is not None:
+            pytest.fail(f"generate ended (status {proc.returncode}) before it could be stopped:\n"
+                        f"{proc.stdout.read()}")
+        time.sleep(0.05)
+    pytest.fail("no samples finished in time")
+
+
+def session_gone(pgid: int, timeout_s: float = 30.0) -> bool:
+    """Whether every process of a stopped client's session (its Dask workers) has exited; SIGKILLs what
+    is left after ``timeout_s`` (no workers are left behind) and returns False."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.1)
+    os.killpg(pgid, signal.SIGKILL)
+    return False

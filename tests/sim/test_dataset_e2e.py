@@ -5,11 +5,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -18,6 +16,7 @@ from em3d_sim.dataset.config import load_config
 from em3d_sim.dataset.manifest import Manifest, folder_checksums
 from em3d_sim.dataset.runner import generate
 from em3d_sim.dataset.verify import verify_dataset
+from sim_helpers import session_gone, wait_for_records
 
 pytestmark = pytest.mark.skipif(
     any(importlib.util.find_spec(m) is None for m in ("mitsuba", "em3d_sim.simulate", "distributed")),
@@ -42,32 +41,6 @@ def _cli(*args: str) -> list[str]:
 def _start(cfg: Path, out: Path) -> subprocess.Popen:
     return subprocess.Popen(_cli("generate", str(cfg), "--out", str(out), "--workers", "2", "--quiet"),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
-
-
-def _wait_for_records(proc: subprocess.Popen, out: Path, count: int, timeout_s: float = 240.0) -> int:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        n = len(list(Manifest(out).lines()))
-        if n >= count:
-            return n
-        if proc.poll() is not None:
-            pytest.fail(f"generate ended (status {proc.returncode}) before it could be killed:\n"
-                        f"{proc.stdout.read()}")
-        time.sleep(0.05)
-    pytest.fail("no samples finished in time")
-
-
-def _group_gone(pgid: int, timeout_s: float = 30.0) -> bool:
-    """Whether every process of the killed client's session (its Dask workers) has exited."""
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        try:
-            os.killpg(pgid, 0)
-        except ProcessLookupError:
-            return True
-        time.sleep(0.1)
-    os.killpg(pgid, signal.SIGKILL)   # do not leave workers behind, then fail
-    return False
 
 
 def _sample_bytes(root: Path) -> dict[str, dict[str, bytes]]:
@@ -109,17 +82,17 @@ def test_generate_interrupted_killed_and_rerun_equals_a_one_worker_run(tmp_path:
 
     # 1. SIGINT (Ctrl-C) after the first sample: exit 130, the finished samples stay valid
     proc = _start(cfg_path, out)
-    _wait_for_records(proc, out, 1)
+    wait_for_records(proc, out, 1)
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=60) == 130, proc.stdout.read()
-    assert _group_gone(proc.pid)
+    assert session_gone(proc.pid)
 
     # 2. SIGKILL after one more sample: no clean-up at all, the workers die with their client
     proc = _start(cfg_path, out)
-    recorded = _wait_for_records(proc, out, len(list(Manifest(out).lines())) + 1)
+    recorded = wait_for_records(proc, out, len(list(Manifest(out).lines())) + 1)
     proc.kill()
     proc.wait(timeout=30)
-    assert _group_gone(proc.pid), "Dask workers outlived the killed client"
+    assert session_gone(proc.pid), "Dask workers outlived the killed client"
     records = Manifest(out).records()
     assert 1 <= recorded < N and len(records) == recorded
     for sid, rec in records.items():                 # every recorded sample is complete and intact

@@ -15,7 +15,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 import tomllib
 from pathlib import Path
 
@@ -35,6 +34,7 @@ from em3d_sim.dataset.manifest import Manifest, folder_checksums
 from em3d_sim.dataset.randomize import randomize_sample, resolve_library
 from em3d_sim.dataset.runner import TMP_DIR, _prepare_root, generate, run_sample
 from em3d_sim.dataset.verify import verify_dataset
+from sim_helpers import session_gone, wait_for_records
 
 cloudpickle.register_pickle_by_value(sys.modules[__name__])   # workers need not import this test file
 
@@ -243,7 +243,7 @@ def test_a_second_client_on_the_same_folder_is_refused(tmp_path: Path) -> None:
 
 
 _INTERRUPTIBLE = """
-import functools, sys, time
+import sys, time
 sys.path.insert(0, {here!r})
 from em3d_core.cli import main
 from em3d_sim.dataset.config import config_from_dict
@@ -272,47 +272,24 @@ def _interruptible(out: Path) -> subprocess.Popen:
                             text=True, start_new_session=True)
 
 
-def _records_reach(proc: subprocess.Popen, out: Path, count: int, timeout_s: float = 120.0) -> int:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        n = len(list(Manifest(out).lines()))
-        if n >= count:
-            return n
-        if proc.poll() is not None:
-            pytest.fail(f"generate ended (status {proc.returncode}) before it was stopped:\n{proc.stdout.read()}")
-        time.sleep(0.05)
-    pytest.fail("no samples finished in time")
-
-
-def _session_gone(pgid: int, timeout_s: float = 30.0) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        try:
-            os.killpg(pgid, 0)
-        except ProcessLookupError:
-            return True
-        time.sleep(0.1)
-    os.killpg(pgid, signal.SIGKILL)   # leave no workers behind, then fail
-    return False
-
-
 def test_interrupted_and_killed_clients_leave_complete_samples_and_no_workers(tmp_path: Path) -> None:
     """The quick stand-in for tests/sim/test_dataset_e2e.py's slow test (its steps 1 and 2, with the
-    stand-in simulator): Ctrl-C (SIGINT) stops `em3d` with status 130 and one line, SIGKILL of the client
+    stand-in simulator): Ctrl-C (SIGINT) stops `em3d` with status 130 and a line saying so (no traceback), SIGKILL of the client
     takes its Dask workers with it, and every recorded sample is complete and intact."""
     out = tmp_path / "ds"
     proc = _interruptible(out)
-    _records_reach(proc, out, 1)
+    wait_for_records(proc, out, 1)
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=60) == 130
-    assert "em3d: interrupted" in proc.stdout.read()
-    assert _session_gone(proc.pid)
+    said = proc.stdout.read()
+    assert "em3d: interrupted" in said and "Traceback" not in said, said
+    assert session_gone(proc.pid)
 
     proc = _interruptible(out)
-    _records_reach(proc, out, len(list(Manifest(out).lines())) + 1)
+    wait_for_records(proc, out, len(list(Manifest(out).lines())) + 1)
     proc.kill()
     proc.wait(timeout=30)
-    assert _session_gone(proc.pid), "Dask workers outlived the killed client"
+    assert session_gone(proc.pid), "Dask workers outlived the killed client"
     records = Manifest(out).records()
     assert 1 <= len(records) < 6
     for sid, rec in records.items():
