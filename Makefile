@@ -12,9 +12,11 @@ OUT ?= demo_out
 setup: $(STAMP)
 
 # Idempotent: the venv is made once, reinstalled when pyproject.toml changes. Where we run as root and no
-# libLLVM >= 16 is present (Debian 12 ships 15), Debian's libllvm19 is installed for drjit's LLVM backend.
+# libLLVM >= 16 is present (Debian 12 ships 15), Debian's libllvm19 is installed for drjit's LLVM backend
+# (any one of the library name patterns matching is enough).
 $(STAMP): pyproject.toml
-	@if ! ls /usr/lib/*/libLLVM-1[6-9]*.so* /usr/lib/*/libLLVM-[2-9][0-9]*.so* /usr/lib/libLLVM-1[6-9]*.so* >/dev/null 2>&1; then \
+	@if ! { for p in '/usr/lib/*/libLLVM-1[6-9]*.so*' '/usr/lib/*/libLLVM-[2-9][0-9]*.so*' '/usr/lib/*/libLLVM.so.1[6-9]*' \
+	        '/usr/lib/*/libLLVM.so.[2-9][0-9]*' '/usr/lib/libLLVM-1[6-9]*.so*'; do compgen -G "$$p"; done | grep -q .; }; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	    echo "setup: installing libllvm19 for drjit's LLVM backend"; \
 	    (apt-get install -y -qq libllvm19 >/dev/null 2>&1 || (apt-get update -qq >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libllvm19 >/dev/null)) \

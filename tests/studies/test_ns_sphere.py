@@ -25,6 +25,7 @@ PINHOLE_TOL = 0.025
 BOUND_FACTOR = 0.9
 
 
+@pytest.mark.slow         # two sphere simulations end to end (~40 s): a study, run by make test-all
 @pytest.mark.skipif(not HAS_MITSUBA, reason="mitsuba not installed (pip install 'em3d[sim]')")
 @pytest.mark.parametrize("n_true", [1.6, 1.8])
 def test_simulated_sphere_index_is_recovered_from_an_exact_cue_and_never_claimed_wrong(tmp_path, psf_stack, n_true):
