@@ -144,8 +144,8 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
           + f"; sum of medians {sum(med.values()):.2f} s; load average {load:.2f}")
     result = {}
     for key, xs in walls.items():
-        result[f"{key}_best_s"], result[f"{key}_median_s"] = min(xs), statistics.median(xs)
-    result.update({f"{k}_median_s": v for k, v in med.items()})
+        result[f"cli_{key}_best_s"], result[f"cli_{key}_median_s"] = min(xs), statistics.median(xs)
+    result.update({f"split_{k}_median_s": v for k, v in med.items()})
     result["load_average"] = load
     return result
 
