@@ -45,9 +45,11 @@ STYLE: dict[str, Any] = {
     "image.origin": "upper",
     "savefig.dpi": 90,
 }
-#: inches per panel (width) and of the figure (height); the panels' layout, in figure fractions
+#: inches per panel (width) and of the figure (height)
 PANEL_W_IN, FIG_H_IN = 4.2, 3.6
-_LEFT, _RIGHT, _BOTTOM, _TOP, _WSPACE = 0.02, 0.94, 0.03, 0.84, 0.25
+#: margins (inches: left, right for the last colour bar's labels) and the panels' heights and gaps
+#: (figure fractions; gaps as a share of a panel's width)
+_LEFT_IN, _RIGHT_IN, _BOTTOM, _TOP, _WSPACE = 0.17, 0.5, 0.03, 0.84, 0.25
 
 
 def subsample(a: np.ndarray, max_side: int = MAX_SIDE_PX) -> np.ndarray:
@@ -87,10 +89,11 @@ class _Layout:
     def __init__(self, n: int) -> None:
         from matplotlib.figure import Figure
 
-        self.fig = Figure(figsize=(PANEL_W_IN * n, FIG_H_IN))
+        width = PANEL_W_IN * n
+        self.fig = Figure(figsize=(width, FIG_H_IN))
         axes = self.fig.subplots(1, n, squeeze=False,
-                                 gridspec_kw={"left": _LEFT, "right": _RIGHT, "bottom": _BOTTOM, "top": _TOP,
-                                              "wspace": _WSPACE})[0]
+                                 gridspec_kw={"left": _LEFT_IN / width, "right": 1 - _RIGHT_IN / width,
+                                              "bottom": _BOTTOM, "top": _TOP, "wspace": _WSPACE})[0]
         self.panels = []
         for ax in axes:
             im = ax.imshow(np.zeros((2, 2)))
