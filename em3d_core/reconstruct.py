@@ -1603,6 +1603,7 @@ def save_result(result: ReconstructionResult, out_dir, *, force: bool = False, f
         summary.update(extra)
     attrs = {"em3d_settings": json.dumps(summary["settings"], sort_keys=True), "em3d_method": result.method,
              "em3d_binning": str(result.binning)}
+
     n = result.normals
 
     def write_maps() -> None:
