@@ -200,7 +200,8 @@ def test_continuity_is_continuous_for_a_smooth_field_and_finds_a_dolp_step(metho
     pb = polarization_branch(raw_from_stokes(stepped, cam, peak_counts=PEAK), cam, method, cfg,
                              edges=False, pol_vec=False)
     cont = pb.continuity
-    assert not cont.continuous and cont.dcd >= cfg.segmentation.dcd_threshold_px     # measured: 69 (improved), 66 (paper)
+    # measured: DCD 69 (improved), 66 (paper)
+    assert not cont.continuous and cont.dcd >= cfg.segmentation.dcd_threshold_px
     # blocks of 10 sensor pixels: their centres' distance to the circle
     n = cont.discontinuity.shape[0]
     c = (np.arange(n) + 0.5) * 10
