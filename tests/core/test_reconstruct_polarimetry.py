@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from em3d_core.reconstruct.grid import dolp_vector, grid_rays
+from em3d_core.reconstruct.grid import grid_rays
 from em3d_core.reconstruct.polarimetry import polarization, polarization_branch
 from em3d_core.sfp import dolp_diffuse, zenith_from_dolp_diffuse
 from em3d_core.stokes import principal_transmittances

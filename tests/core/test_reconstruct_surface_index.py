@@ -1,18 +1,20 @@
 """Stage 6, the surface index (em3d_core.reconstruct.surface_index), on analytic diffuse surfaces: the DoLP
 is Eq. 2 of the true zenith (about each pixel's ray) at a known index, the completed depth's zenith is
 the true one, the azimuth is the true one. Eq. S22 then recovers the index to its grid step, the
-improved method's fallback (too few cue windows for the relief test) flags the index unresolved, and
-the normals are those of (theta, phi) about the rays."""
+improved method's relief test recovers a plane's index and azimuth sense from exact cue windows, its
+fallback (too few cue windows for the relief test) flags the index unresolved, and the normals are
+those of (theta, phi) about the rays."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from em3d_core.disambiguation import wrap_angle
 from em3d_core.reconstruct.azimuth import Azimuth
 from em3d_core.reconstruct.grid import cell_coords, grid_rays
 from em3d_core.reconstruct.surface_index import improved_surface_index, paper_surface_index
 from em3d_core.sfp import angles_from_normals, dolp_diffuse, normals_from_angles, zenith_from_dolp_diffuse
-from recon_synth import cue_windows, synthetic_camera, synthetic_cue, tilted_plane_normal
+from recon_synth import cue_windows, plane_depth, synthetic_camera, synthetic_cue, tilted_plane_normal
 
 FRAME = (256, 256)
 
@@ -158,3 +160,36 @@ def test_improved_without_enough_cue_windows_falls_back_to_eq_s22(cam, max_sigma
             seg = labels == k
             np.testing.assert_array_equal(out.theta[seg], zenith_from_dolp_diffuse(dolp[seg], out.n_s[k]))
     _check_normals(out, grid_rays(cam, labels.shape, b)[2])
+
+
+@pytest.mark.parametrize("tilt_deg, azimuth, n_true", [(30.0, 0.5, 1.7), (45.0, 2.0, 1.4)])
+def test_improved_relief_test_recovers_a_planes_index_and_azimuth_sense(tilt_deg, azimuth, n_true):
+    """A tilted plane filling a 384 px frame, its cue windows holding its depth (36, all valid): the
+    relief the polarization normals integrate to matches the cue's only at the true index (measured:
+    within 6e-5, sigma ~1e-8 without noise), which is then resolved; with the stage-5 azimuth reversed
+    (no joint solve), the relief test's flipped hypothesis fits and the azimuth comes back true."""
+    cam = synthetic_camera((384, 384))
+    b, shape = 2, (192, 192)
+    cfg = cam.reconstruction
+    x, y, rays = grid_rays(cam, shape, b)
+    nrm = tilted_plane_normal(np.radians(tilt_deg), azimuth)
+    theta, phi = angles_from_normals(np.broadcast_to(nrm, rays.shape), view_dirs=rays)
+    dolp = dolp_diffuse(theta, n_true)
+    labels = np.ones(shape, np.int32)
+    cv, cu = cue_windows(cam)
+    (cx, cy), f = cam.principal_point_px, cam.focal_px
+    xc, yc = np.meshgrid((cu - cx) / f, (cv - cy) / f)
+    cue = synthetic_cue(cam, plane_depth(nrm, 0.8, xc, yc))
+    rv, ru = cell_coords(cue, shape, b)
+    theta_raw = zenith_from_dolp_diffuse(dolp, cfg.surface_index.initial_ns)
+    for phi_in in (phi, wrap_angle(phi + np.pi)):
+        az = Azimuth(phi=phi_in, families={1: ("diffuse", 1.0)}, theta_depth=theta, phi_depth=phi, joint={})
+        out = improved_surface_index(az, labels, dolp, np.mod(phi, np.pi), theta_raw, cue, cam, b, cfg,
+                                     s0=None, rv=rv, ru=ru)
+        assert abs(out.n_s[1] - n_true) < 1e-3 and out.unresolved == set(), out.n_s
+        assert out.sigma[1] < cfg.surface_index.ns_max_sigma
+        assert np.all(np.abs(wrap_angle(out.phi - phi)) < 1e-9)
+        fam, margin = out.families[1]
+        assert fam == "diffuse" and margin < 0.1                # the other hypotheses fit far worse
+        np.testing.assert_allclose(out.normals, np.broadcast_to(nrm, rays.shape), atol=1e-4)
+        _check_normals(out, rays)
