@@ -126,7 +126,10 @@ def test_relevel_sets_the_median_cue_to_surface_log_ratio_to_zero(cam):
     cv, cu = cue_windows(big)
     (cx, cy), f = big.principal_point_px, big.focal_px
     xc, yc = np.meshgrid((cu - cx) / f, (cv - cy) / f)
-    cue = synthetic_cue(big, plane_depth(n, Z0, xc, yc))
+    cue_depth = plane_depth(n, Z0, xc, yc)
+    cue_depth[2, 0] *= 1.015                     # one window 1.5 % off, within the outlier tests' 2 %:
+    cue_depth[3, 1] *= 1.012                     # the median ignores them (a mean would move 0.2 %)
+    cue = synthetic_cue(big, cue_depth)
     out = relevel(depth, labels, cue, b, big.reconstruction)
     for k in (1, 2):
         seg = labels == k
