@@ -155,7 +155,8 @@ def test_raw_zenith_is_eq2_inverted_at_the_initial_index(cam, method, initial_ns
     np.testing.assert_array_equal(pb.theta_raw, zenith_from_dolp_diffuse(np.clip(pb.dolp, 0, 1), initial_ns))
     truth = theta[::b, ::b]
     inner = (slice(4, -4), slice(4, -4))
-    # d theta / d DoLP is below 10 rad per unit DoLP above 10 deg; the DoLP's rounding error < 1e-3
+    # d theta / d DoLP reaches 50 rad per unit DoLP at 10 deg (n 1.5), where the counts' rounding moves
+    # the DoLP by a few 1e-5: measured largest error 0.11-0.17 deg
     err = np.abs(pb.theta_raw - truth)[inner]
     assert err.max() < np.radians(0.3), np.degrees(err.max())
     # the branch's other products: the DoLP vector and (paper only) the working grid's rays
