@@ -1,7 +1,7 @@
 """Benchmark suites (``benchmark/suites.toml``): the runs of a suite, each a scene plus its changes.
 
-A :class:`Run` names a scene file of ``benchmark/scenes/`` (package data: the suites, the demo and
-the studies find them in an installed wheel too), an optional sensor window and sample count, and the
+A :class:`Run` names a scene file of the checkout's top-level ``scenes/`` (:data:`SCENES_DIR`;
+``$EM3D_SCENES_DIR`` for an installed package), an optional sensor window and sample count, and the
 scene keys it replaces (dotted paths into the scene TOML: ``objects.0.position.2``). Sweeps expand to
 runs; groups gather runs whose surface indices are compared (repeatability over poses, separation
 between materials).
@@ -33,7 +33,7 @@ class Run:
     Attributes
     ----------
     name : unique name in the suite (the scene's name, or ``SCENE-<variable>-<i>`` for sweeps).
-    scene : the scene's stem (``benchmark/scenes/<scene>.toml``).
+    scene : the scene's stem (``scenes/<scene>.toml``).
     roi : sensor window (x, y, width, height) in pixels, or None for the scene file's.
     spp : samples per pixel, or None for the scene file's.
     changes : dotted scene key -> value, applied in order.
@@ -196,7 +196,8 @@ def _expand(sw: dict[str, Any], default_spp: int | None, path: Path, where: str)
 def _scene(entry: dict[str, Any], path: Path, where: str) -> str:
     scene = entry.get("scene")
     if not isinstance(scene, str) or not (SCENES_DIR / f"{scene}.toml").is_file():
-        raise InputError(f"no scene file benchmark/scenes/{scene}.toml", path=path, field=f"{where}.scene")
+        raise InputError(f"no scene file {SCENES_DIR / f'{scene}.toml'} (an installed package finds the scene "
+                         f"files through $EM3D_SCENES_DIR)", path=path, field=f"{where}.scene")
     return scene
 
 
