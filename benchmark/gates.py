@@ -9,12 +9,12 @@ a failing gate is a regression to report. A gate whose metric is missing or NaN 
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from em3d_core.errors import InputError
+from em3d_core.io import read_toml
 
 GATES_FILE = Path(__file__).with_name("gates.toml")
 
@@ -49,12 +49,9 @@ class Verdict:
 
 def load_gates(suite: str, *, path: Path = GATES_FILE) -> list[Gate]:
     """The gates of ``suite`` (none when the file has no table for it)."""
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
+    if not Path(path).exists():
         return []
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"not valid TOML ({exc})", path=path) from None
+    data = read_toml(path, what="gates file")
     gates = []
     for kind in ("runs", "groups"):
         for where, methods in data.get(suite, {}).get(kind, {}).items():

@@ -13,7 +13,6 @@ import os
 import platform
 import sys
 import time
-import tomllib
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -21,7 +20,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from em3d_core.io import read_json, write_json
+from em3d_core.io import read_json, read_toml, write_json
 from em3d_core.metrics import as_float, flat_metrics, load_truth, score_arrays
 
 from benchmark import groups as group_metrics
@@ -63,7 +62,7 @@ def resolve_scene(run: Run):
     """The validated :class:`em3d_sim.scene.Scene` of ``run`` (its scene file plus its changes)."""
     from em3d_sim.scene import scene_from_dict
 
-    data = tomllib.loads(run.scene_path.read_text())
+    data = read_toml(run.scene_path, what="scene file")
     changes = dict(run.changes)
     if run.roi is not None:
         changes["camera.roi"] = list(run.roi)

@@ -12,12 +12,12 @@ import copy
 import fnmatch
 import itertools
 import os
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from em3d_core.errors import InputError
+from em3d_core.io import read_toml
 
 #: the shipped scene files (each mirrors a figure of the paper): the checkout's top-level ``scenes/``,
 #: where users keep and edit them too; ``$EM3D_SCENES_DIR`` points an installed package at a copy
@@ -121,12 +121,7 @@ def apply_changes(scene: dict[str, Any], changes: dict[str, Any]) -> dict[str, A
 
 # ------------------------------------------------------------------------------------------ private
 def _read(path: Path) -> dict[str, Any]:
-    try:
-        return tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise InputError("no such suites file", path=path) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"not valid TOML ({exc})", path=path) from None
+    return read_toml(path, what="suites file")
 
 
 def _build(name: str, data: dict[str, Any], path: Path, seen: tuple[str, ...]) -> Suite:

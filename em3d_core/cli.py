@@ -2,15 +2,19 @@
 
 Core subcommands live in :mod:`em3d_core.commands`; ``em3d_sim`` and ``benchmark`` add theirs through
 the ``em3d.commands`` entry-point group, so a core-only install still works and the core imports
-neither. Bad input (:class:`~em3d_core.errors.InputError`) becomes one line on stderr and exit status 2.
+neither. Every subcommand runs behind one error boundary: bad input (:class:`~em3d_core.errors.InputError`,
+or an OS error on the user's files) becomes one line on stderr and exit status 2, an interrupt one line
+and 130, anything else (a bug) one line naming a log file with the traceback and 1.
 
 Every subcommand is imported only when it runs (or when ``--help`` lists them): ``em3d reconstruct``
 loads its own module and never the entry points of the plugins (em3d_sim, Mitsuba, benchmark, dask).
 """
 from __future__ import annotations
 
+import errno
 import importlib
 import importlib.util
+import os
 import sys
 
 import click
@@ -54,7 +58,18 @@ class _Em3dGroup(click.Group):
                 raise InputError(f"'em3d {name}' needs {missing}; install with: pip install 'em3d[sim]'")
             return _unavailable
 
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        ctx.meta["em3d.args"] = list(args)          # for the log of a bug
+        return super().parse_args(ctx, args)
+
     def invoke(self, ctx: click.Context) -> object:
+        """Run the subcommand behind the one error boundary of every command.
+
+        Bad input (:class:`InputError`, or an OS error on the user's files such as no permission or a
+        full disk): one line, exit status 2. An interrupt: one line, exit status 130. Click's own
+        exceptions (usage errors, ``ctx.exit``) and ``SystemExit`` pass. Anything else is a bug: one
+        line naming a log file that holds the traceback, exit status 1.
+        """
         try:
             return super().invoke(ctx)
         except InputError as exc:
@@ -63,6 +78,45 @@ class _Em3dGroup(click.Group):
         except KeyboardInterrupt:
             click.echo("em3d: interrupted", err=True)
             ctx.exit(130)
+        except (click.ClickException, click.exceptions.Exit, click.exceptions.Abort):
+            raise
+        except OSError as exc:
+            if exc.errno not in _USER_ERRNOS:
+                _report_bug(exc, ctx)
+                ctx.exit(1)
+            where = f"{exc.filename}: " if exc.filename else ""
+            click.echo(f"em3d: error: {where}{exc.strerror or exc}", err=True)
+            ctx.exit(2)
+        except Exception as exc:
+            _report_bug(exc, ctx)
+            ctx.exit(1)
+
+
+#: OS errors that are the user's to fix (their paths, permissions, disk), not bugs
+_USER_ERRNOS = frozenset(getattr(errno, name) for name in (
+    "EACCES", "EPERM", "EROFS", "ENOSPC", "EDQUOT", "ENOTDIR", "EISDIR", "ENAMETOOLONG", "ELOOP"))
+
+
+def _report_bug(exc: BaseException, ctx: click.Context) -> None:
+    """Write ``exc``'s traceback and the command line to a new log file in the temporary folder
+    (``$TMPDIR``) and say so in one line on stderr; where no log can be written, print the traceback."""
+    import shlex
+    import tempfile
+    import traceback
+
+    text = shlex.join(["em3d", *ctx.meta.get("em3d.args", [])]) + "\n\n" + "".join(traceback.format_exception(exc))
+    detail = str(exc).strip().splitlines()
+    summary = f"{type(exc).__name__}: {detail[0] if detail else 'no detail'}"
+    try:
+        fd, log = tempfile.mkstemp(prefix="em3d-crash-", suffix=".log")
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+    except OSError:
+        click.echo(text, err=True, nl=False)
+        click.echo(f"em3d: internal error ({summary}); this is a bug", err=True)
+        return
+    click.echo(f"em3d: internal error ({summary}); this is a bug, please report it with the traceback in {log}",
+               err=True)
 
 
 @click.group(cls=_Em3dGroup, context_settings={"help_option_names": ["-h", "--help"]})

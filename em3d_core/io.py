@@ -52,7 +52,11 @@ def _new_file_beside(path: Path) -> Path:
 
 
 def prepare_out_dir(out: str | Path, names: list[str], *, force: bool) -> Path:
-    """Create ``out`` and refuse, unless ``force``, when any of ``names`` already exists in it."""
+    """Create ``out`` and refuse, unless ``force``, when any of ``names`` already exists in it.
+
+    A folder that cannot be made (a file on its path, no permission, a read-only or virtual file
+    system) is an InputError naming it.
+    """
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError("exists and is not a directory", path=out)
@@ -61,7 +65,10 @@ def prepare_out_dir(out: str | Path, names: list[str], *, force: bool) -> Path:
         raise OutputExistsError(
             f"would overwrite {', '.join(existing)}; pass --force to replace them", path=out
         )
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create the output folder ({exc.strerror or exc})", path=out) from None
     return out
 
 
@@ -72,29 +79,42 @@ def write_json(path: str | Path, data: Any) -> None:
         tmp.write_text(text)
 
 
-def _read_parsed(path: str | Path, parse, error: type[Exception], describe) -> Any:
-    """``parse(text of path)``; a missing file, or ``error`` from the parser, raises InputError naming
-    the file (``describe(exc)`` says what is wrong)."""
+def _read_parsed(path: str | Path, parse, error: type[Exception], describe, *, what: str = "file") -> Any:
+    """``parse(text of path)``; a missing or unreadable file, bytes that are not UTF-8, or ``error`` from
+    the parser raise InputError naming the file (``describe(exc)`` says what is wrong; ``what`` names
+    the kind of file in "no such ...")."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError("no such file", path=path)
+    if not path.exists():
+        raise InputError(f"no such {what}", path=path)
     try:
-        return parse(path.read_text())
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(not_utf8(exc), path=path) from None
+    except OSError as exc:
+        raise InputError(f"cannot read ({exc.strerror or exc})", path=path) from None
+    try:
+        return parse(text)
     except error as exc:
         raise InputError(describe(exc), path=path) from None
 
 
-def read_json(path: str | Path) -> Any:
-    """Parse a JSON file; a missing or malformed file raises InputError naming it."""
+def not_utf8(exc: UnicodeDecodeError) -> str:
+    """One line saying where bytes that should be UTF-8 text are not."""
+    return f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start})"
+
+
+def read_json(path: str | Path, *, what: str = "file") -> Any:
+    """Parse a JSON file; a missing, unreadable or malformed file raises InputError naming it."""
     return _read_parsed(path, json.loads, json.JSONDecodeError,
-                        lambda exc: f"not valid JSON ({exc.msg}, line {exc.lineno})")
+                        lambda exc: f"not valid JSON ({exc.msg}, line {exc.lineno})", what=what)
 
 
-def read_toml(path: str | Path) -> dict[str, Any]:
-    """Parse a TOML file; a missing or malformed file raises InputError naming it."""
+def read_toml(path: str | Path, *, what: str = "file") -> dict[str, Any]:
+    """Parse a TOML file; a missing, unreadable or malformed file raises InputError naming it."""
     import tomllib
 
-    return _read_parsed(path, tomllib.loads, tomllib.TOMLDecodeError, lambda exc: f"not valid TOML ({exc})")
+    return _read_parsed(path, tomllib.loads, tomllib.TOMLDecodeError, lambda exc: f"not valid TOML ({exc})",
+                        what=what)
 
 
 def _jsonable(x: Any) -> Any:

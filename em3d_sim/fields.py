@@ -4,22 +4,10 @@ command line turns into one line and exit status 2."""
 from __future__ import annotations
 
 import math
-import tomllib
-from pathlib import Path
 from typing import Any
 
 from em3d_core.errors import InputError
-
-
-def read_toml(path: Path, *, what: str = "file") -> dict[str, Any]:
-    """Parsed TOML of ``path``; a missing file or bad TOML is an InputError naming the file (``what``
-    says what the file is: "no such scene file")."""
-    if not path.is_file():
-        raise InputError(f"no such {what}", path=path)
-    try:
-        return tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"not valid TOML ({exc})", path=path) from None
+from em3d_core.io import read_toml  # noqa: F401  (the scene and material readers' reader)
 
 
 def table(v: Any, key: str) -> dict:

@@ -17,7 +17,8 @@ import os
 from pathlib import Path
 from typing import Any, Iterator
 
-from em3d_core.io import atomic_path
+from em3d_core.errors import InputError
+from em3d_core.io import atomic_path, not_utf8
 
 MANIFEST_NAME = "manifest.jsonl"
 
@@ -67,11 +68,21 @@ class Manifest:
         self.path = Path(root) / MANIFEST_NAME
 
     def lines(self) -> Iterator[dict[str, Any]]:
-        """Every well-formed record in file order (a torn or foreign line is skipped)."""
+        """Every well-formed record in file order (a torn line, or one that is not a record, is skipped).
+
+        Raises
+        ------
+        InputError : a line that is not UTF-8 (records are ASCII, so even a torn one is): the file is
+            not this dataset's record; nothing is dropped from it.
+        """
         if not self.path.is_file():
             return
-        with open(self.path, encoding="utf-8") as fh:
-            for line in fh:
+        with open(self.path, "rb") as fh:
+            for number, raw in enumerate(fh, start=1):
+                try:
+                    line = raw.decode("utf-8")
+                except UnicodeDecodeError as exc:
+                    raise InputError(not_utf8(exc), path=self.path, field=f"line {number}") from None
                 try:
                     rec = json.loads(line)
                 except json.JSONDecodeError:
