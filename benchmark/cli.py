@@ -9,7 +9,7 @@ import click
 from em3d_core.io import prepare_out_dir
 
 from benchmark.cache import default_cache_dir
-from benchmark.gates import GATES_FILE
+from benchmark.gates import GATES_FILE, check_gates, suite_gates
 from benchmark.suites import load_suite, suite_names
 
 
@@ -24,15 +24,17 @@ from benchmark.suites import load_suite, suite_names
 @click.option("--cache-dir", type=click.Path(path_type=Path), default=None,
               help="Simulation cache (default $EM3D_CACHE_DIR/bench or ~/.cache/em3d/bench).")
 @click.option("--no-figures", is_flag=True, help="Skip the figures (faster).")
-@click.option("--gates", "gates_file", type=click.Path(path_type=Path), default=GATES_FILE, show_default=False,
-              help="Gate thresholds file (default benchmark/gates.toml).")
+@click.option("--gates", "gates_file", type=click.Path(path_type=Path), default=None,
+              help="Gate thresholds file (default benchmark/gates.toml); it must gate runs of the suite.")
 def bench(suite_name: str, out: Path | None, list_only: bool, jobs: int, force: bool, cache_dir: Path | None,
-          no_figures: bool, gates_file: Path) -> None:
+          no_figures: bool, gates_file: Path | None) -> None:
     """Simulate, reconstruct and score every scene of a suite with every method (DH-PSF only raw and
     completed, SfP only, EM3D paper, EM3D improved); write summary.json, report.md and figures.
 
     Simulations are cached by the content of scene, camera and simulator version, so a second run only
-    reconstructs. Exits 1 when a gate of benchmark/gates.toml fails, naming it.
+    reconstructs. Exits 1 when a gate of benchmark/gates.toml fails, naming it. A --gates file that
+    gates none of the suite's runs (missing, empty, another suite's) is refused before anything runs;
+    with the default file, a suite without gates there (seeds, frames) runs ungated and says so.
     """
     suite = load_suite(suite_name)
     if list_only:
@@ -48,17 +50,21 @@ def bench(suite_name: str, out: Path | None, list_only: bool, jobs: int, force: 
         raise click.UsageError("--out DIR is required (or --list)")
     from benchmark.runner import OUTPUTS, BenchOptions, run_suite
 
+    gates = suite_gates(suite, gates_file or GATES_FILE)
+    if gates_file is not None:
+        check_gates(suite, gates, gates_file)
     prepare_out_dir(out, list(OUTPUTS), force=force)
     opts = BenchOptions(out_dir=out, cache_dir=cache_dir or default_cache_dir(), jobs=jobs,
-                        figures=not no_figures, gates_file=gates_file)
+                        figures=not no_figures, gates_file=gates_file or GATES_FILE)
     summary = run_suite(suite, opts, progress=True)
     for r in summary["runs"]:
         if r.get("error"):
             click.echo(f"run {r['name']} failed: {r['error']}", err=True)
     failed = [g for g in summary["gates"] if not g["passed"]]
     n = len(summary["gates"])
+    verdict = f"gates {n - len(failed)}/{n} passed" if n else f"suite {suite.name} has no gates (not gated)"
     click.echo(f"{len(summary['runs'])} runs in {summary['seconds_total']:.1f} s "
-               f"({summary['simulated']} simulated, {summary['cached']} cached); gates {n - len(failed)}/{n} passed")
+               f"({summary['simulated']} simulated, {summary['cached']} cached); {verdict}")
     click.echo(f"report: {out / 'report.md'}  summary: {out / 'summary.json'}")
     if failed or summary["errors"]:
         for g in failed:

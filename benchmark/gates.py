@@ -16,6 +16,8 @@ from typing import Any
 from em3d_core.errors import InputError
 from em3d_core.io import read_toml
 
+from benchmark.suites import Suite
+
 GATES_FILE = Path(__file__).with_name("gates.toml")
 
 
@@ -48,9 +50,12 @@ class Verdict:
 
 
 def load_gates(suite: str, *, path: Path = GATES_FILE) -> list[Gate]:
-    """The gates of ``suite`` (none when the file has no table for it)."""
-    if not Path(path).exists():
-        return []
+    """The gates of ``suite`` (none when the file has no table for it).
+
+    Raises
+    ------
+    InputError : a missing or unreadable file, bad TOML, a gate that is not ``{max = X}`` / ``{min = X}``.
+    """
     data = read_toml(path, what="gates file")
     gates = []
     for kind in ("runs", "groups"):
@@ -63,6 +68,30 @@ def load_gates(suite: str, *, path: Path = GATES_FILE) -> list[Gate]:
                     bound, thr = next(iter(spec.items()))
                     gates.append(Gate(suite, f"{kind}/{where}", method, metric, bound, float(thr)))
     return gates
+
+
+def suite_gates(suite: Suite, path: Path = GATES_FILE) -> list[Gate]:
+    """The gates of ``suite`` and of the suites it includes (their runs are its runs)."""
+    return [g for name in (suite.name,) + suite.includes for g in load_gates(name, path=path)]
+
+
+def check_gates(suite: Suite, gates: list[Gate], path: Path) -> None:
+    """Refuse gates that cannot fail: none for ``suite``, or none naming one of its runs or groups.
+
+    A gate naming a run the suite lacks fails on its own (its metric is missing); this check catches
+    the file that gates nothing at all, which would otherwise report "0/0 passed" and exit 0.
+
+    Raises
+    ------
+    InputError : naming ``path``.
+    """
+    if not gates:
+        raise InputError(f"holds no gate of suite {suite.name!r}"
+                         + (f" or of {', '.join(map(repr, suite.includes))}" if suite.includes else ""), path=path)
+    wheres = {f"runs/{r.name}" for r in suite.runs} | {f"groups/{g.name}" for g in suite.groups}
+    if not any(g.where in wheres for g in gates):
+        raise InputError(f"none of its {len(gates)} gates names a run or group of suite {suite.name!r} "
+                         f"(e.g. {gates[0].where}; see em3d bench --list --suite {suite.name})", path=path)
 
 
 def evaluate(gates: list[Gate], values: dict[str, dict[str, dict[str, float]]]) -> list[Verdict]:

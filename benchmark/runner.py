@@ -25,7 +25,7 @@ from em3d_core.metrics import as_float, flat_metrics, load_truth, score_arrays
 
 from benchmark import groups as group_metrics
 from benchmark.cache import default_cache_dir, simulation_key, simulator_version
-from benchmark.gates import GATES_FILE, evaluate, load_gates
+from benchmark.gates import GATES_FILE, evaluate, suite_gates
 from benchmark.suites import Run, Suite, apply_changes
 
 OUTPUTS = ("summary.json", "report.md")
@@ -41,7 +41,7 @@ class BenchOptions:
     cache_dir : simulation cache (default ``$EM3D_CACHE_DIR/bench`` or ``~/.cache/em3d/bench``).
     jobs : runs in parallel (processes).
     figures : write the per-run and per-sweep figures.
-    gates_file : the thresholds file.
+    gates_file : the thresholds file (it must exist; a suite it holds no gate of is not gated).
     methods : the methods to run (default: all of :data:`benchmark.baselines.METHODS`).
     """
 
@@ -207,6 +207,7 @@ def run_suite(suite: Suite, opts: BenchOptions, *, progress: bool = True,
     from benchmark.report import write_report
 
     t0 = time.perf_counter()
+    gates = suite_gates(suite, opts.gates_file)      # a bad gates file fails before the runs, not after
     opts.out_dir.mkdir(parents=True, exist_ok=True)
     rows: dict[str, dict[str, Any]] = {}
     bar = progress_bar(total=len(suite.runs), desc=f"bench {suite.name}", unit="run", progress=progress,
@@ -230,7 +231,6 @@ def run_suite(suite: Suite, opts: BenchOptions, *, progress: bool = True,
     bar.close()
     ordered = [rows[r.name] for r in suite.runs]
     groups = group_summary(suite, ordered)
-    gates = [g for name in (suite.name,) + suite.includes for g in load_gates(name, path=opts.gates_file)]
     verdicts = evaluate(gates, gate_values(ordered, groups))     # an included suite's gates hold here too
     errors = [r for r in ordered if r.get("error")]
     summary: dict[str, Any] = {

@@ -55,3 +55,63 @@ def test_cache_key_follows_content(tmp_path):
     assert key(base) == key(Run(name="other-name", scene="distance_plane", roi=(1200, 1000, 48, 48), spp=1))
     assert key(base) != key(moved)
     assert key(base) != key(Run(name="p", scene="distance_plane", roi=(1200, 1000, 48, 48), spp=2))
+
+
+# ------------------------------------------------------------------- gates that cannot pass vacuously
+def _never_run(monkeypatch):
+    """Make running a suite an error: a refused gates file must be refused before any work."""
+    import benchmark.runner as runner
+
+    def fail(*args, **kwargs):
+        raise AssertionError("the suite ran although its gates file was refused")
+
+    monkeypatch.setattr(runner, "run_suite", fail)
+
+
+@pytest.mark.parametrize("content, message", [
+    (None, "no such gates file"),
+    ("", "holds no gate of suite 'quick'"),
+    ("# only comments\nversion = 3\n", "holds no gate of suite 'quick'"),
+    ('[paper.runs.fig3d_face.em3d_improved]\n"depth.normalized_error" = { max = 0.1 }\n',
+     "holds no gate of suite 'quick'"),
+    ('[quick.runs.no_such_run.em3d_improved]\n"depth.normalized_error" = { max = 0.1 }\n'
+     '[quick.groups.no_such_group.em3d_paper]\nn_s_spread = { max = 0.1 }\n',
+     "none of its 2 gates names a run or group of suite 'quick'"),
+    (b"# r\xe9glage\n", "not UTF-8"),
+])
+def test_a_gates_file_that_gates_nothing_is_refused(tmp_path, monkeypatch, content, message):
+    """Missing, empty, for another suite, for runs the suite does not have, unreadable: exit 2 with one
+    line naming the file, before anything runs or is written (``gates 0/0 passed`` and exit 0 before)."""
+    _never_run(monkeypatch)
+    gates = tmp_path / "mygates.toml"
+    if isinstance(content, str):
+        gates.write_text(content)
+    elif content is not None:
+        gates.write_bytes(content)
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["bench", "--suite", "quick", "--gates", str(gates), "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(gates) in lines[0] and message in lines[0], res.stderr
+    assert not out.exists()
+
+
+def test_an_ungated_suite_says_so_and_a_gated_one_keeps_its_gates(tmp_path, monkeypatch):
+    """With the versioned gates file, a measurement suite without gates (frames) runs and says it is
+    not gated, instead of "gates 0/0 passed"; the quick suite is gated by the default file."""
+    import benchmark.runner as runner
+    from benchmark.gates import GATES_FILE, suite_gates
+    from benchmark.suites import load_suite
+
+    assert suite_gates(load_suite("frames"), GATES_FILE) == []
+    assert len(suite_gates(load_suite("quick"), GATES_FILE)) > 0
+
+    monkeypatch.setattr(runner, "run_suite", lambda suite, opts, progress=True: {
+        "runs": [{"name": r.name} for r in suite.runs], "errors": [], "simulated": 0, "cached": 3,
+        "seconds_total": 1.0, "gates": []})
+    res = CliRunner().invoke(main, ["bench", "--suite", "frames", "--out", str(tmp_path / "f")])
+    assert res.exit_code == 0, res.output
+    assert "suite frames has no gates" in res.output and "0/0" not in res.output
+    explicit = CliRunner().invoke(main, ["bench", "--suite", "frames", "--gates", str(GATES_FILE),
+                                         "--out", str(tmp_path / "g")])
+    assert explicit.exit_code == 2 and "holds no gate of suite 'frames'" in explicit.stderr

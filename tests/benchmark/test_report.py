@@ -104,7 +104,8 @@ def test_proposed_gates_pass_their_measurement_and_catch_a_regression(tmp_path):
 
     runs = (Run(name="a", scene="distance_plane", x=0.002),)
     suite = Suite(name="t", description="", runs=runs)
-    s = run_suite(suite, BenchOptions(out_dir=tmp_path / "o", gates_file=tmp_path / "none.toml", figures=False),
+    (tmp_path / "empty.toml").write_text("")          # no gates yet (a missing file is an error)
+    s = run_suite(suite, BenchOptions(out_dir=tmp_path / "o", gates_file=tmp_path / "empty.toml", figures=False),
                   progress=False, worker=_fake_worker)
     f = tmp_path / "gates.toml"
     f.write_text(propose_gates(s))
