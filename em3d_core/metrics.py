@@ -462,10 +462,38 @@ def score(recon_dir: str | Path, truth_dir: str | Path) -> dict[str, Any]:
 
     Returns the dict of :func:`score_arrays` plus ``recon_dir`` and ``truth_dir``.
     """
+    check_same_window(recon_dir, truth_dir)
     out = score_arrays(load_recon(recon_dir), load_truth(truth_dir))
     out["recon_dir"] = str(recon_dir)
     out["truth_dir"] = str(truth_dir)
     return out
+
+
+def check_same_window(recon_dir: str | Path, truth_dir: str | Path) -> None:
+    """Refuse a truth simulated on another sensor window than the reconstruction's frame.
+
+    Compares ``window.roi`` of the reconstruction's ``result.json`` with ``settings.roi`` of the
+    simulation's ``meta.json`` (x, y, width, height in full-sensor pixels); where either is not
+    recorded (older outputs, a hand-made truth) there is nothing to compare.
+
+    Raises
+    ------
+    InputError : the windows differ (the truth would be resampled onto a grid it does not cover).
+    """
+    rec_file, sim_file = Path(recon_dir) / "result.json", Path(truth_dir) / "meta.json"
+    rec_roi = _recorded(rec_file, "window", "roi")
+    sim_roi = _recorded(sim_file, "settings", "roi")
+    if rec_roi is not None and sim_roi is not None and list(rec_roi) != list(sim_roi):
+        raise InputError(f"the reconstruction's window {list(rec_roi)} ({rec_file}) is not the truth's "
+                         f"window {list(sim_roi)} ({sim_file}); score against the simulation of the "
+                         f"reconstructed frame", field="--truth")
+
+
+def _recorded(path: Path, table: str, key: str) -> Any:
+    """``data[table][key]`` of a JSON file, or None where the file, the table or the key is absent."""
+    data = read_json(path) if path.is_file() else {}
+    section = data.get(table) if isinstance(data, dict) else None
+    return section.get(key) if isinstance(section, dict) else None
 
 
 def flat_metrics(metrics: dict[str, Any]) -> dict[str, float]:

@@ -78,6 +78,8 @@ class ReconstructionResult:
         return {
             "method": self.method,
             "grid": {"shape": list(self.depth.shape), "binning": self.binning},
+            # the sensor window the frame came from (x, y, width, height px): `em3d score` checks it
+            "window": None if self.camera is None else {"roi": [int(v) for v in self.camera.sensor.roi]},
             "segments": [s.to_dict() for s in self.segments],
             "dcd": self.dcd,
             "continuous": self.continuous,

@@ -8,6 +8,7 @@ import pytest
 from click.testing import CliRunner
 
 from em3d_core.cli import main
+from em3d_core.errors import InputError
 from em3d_core.io import write_exr, write_json
 from em3d_core.metrics import (Recon, Truth, azimuth_accuracy, depth_metrics, flat_metrics, normal_metrics,
                                resample_area, resample_truth, score, score_arrays)
@@ -207,6 +208,32 @@ def test_score_reads_directories_and_resamples(tmp_path):
     assert again.exit_code == 2 and "--force" in again.output
     missing = runner.invoke(main, ["score", str(tmp_path / "nope"), "--truth", str(sim)])
     assert missing.exit_code == 2 and "nope" in missing.output
+
+
+def test_score_refuses_a_truth_of_another_window(tmp_path):
+    """A 128 px reconstruction scored against a 256 px simulation's truth was resampled onto it and
+    scored (0.391 % where its own truth gives 0.605 %): the windows (result.json's window.roi,
+    meta.json's settings.roi) must be the same, else exit 2 naming both."""
+    t = _two_object_truth()
+    sim, rec = tmp_path / "sim", tmp_path / "rec"
+    write_exr(sim / "truth.exr", {"Z": t.z, "N.X": t.normals[..., 0], "N.Y": t.normals[..., 1],
+                                  "N.Z": t.normals[..., 2], "ior": np.zeros(t.z.shape),
+                                  "material": t.object_id.astype(float), "mask": t.mask.astype(float)})
+    write_json(sim / "meta.json", {"objects": t.objects, "settings": {"roi": [1096, 896, 40, 20]}})
+    z = np.full((10, 20), 0.603)
+    write_exr(rec / "depth.exr", {"Z": z})
+    write_json(rec / "result.json", {"segments": [], "window": {"roi": [1116, 906, 20, 10]}})
+    with pytest.raises(InputError, match=r"window \[1116, 906, 20, 10\].*\[1096, 896, 40, 20\]"):
+        score(rec, sim)
+    res = CliRunner().invoke(main, ["score", str(rec), "--truth", str(sim)])
+    assert res.exit_code == 2 and len(res.stderr.strip().splitlines()) == 1, res.output
+    assert "[1116, 906, 20, 10]" in res.stderr and "[1096, 896, 40, 20]" in res.stderr
+    assert not (rec / "metrics.json").exists()
+
+    write_json(rec / "result.json", {"segments": [], "window": {"roi": [1096, 896, 40, 20]}})
+    assert score(rec, sim)["depth"]["normalized_error"] == pytest.approx(0.005, rel=1e-4)   # same window
+    write_json(rec / "result.json", {"segments": []})                # written before windows were recorded
+    assert score(rec, sim)["depth"]["normalized_error"] == pytest.approx(0.005, rel=1e-4)
 
 
 def test_a_segment_spanning_object_and_background_gives_the_object_its_index():

@@ -56,6 +56,7 @@ def test_summary_of_a_reconstruction_is_json_ready_and_describes_it(results, met
     assert _same(s, json.loads((tmp_path / "result.json").read_text()))
     h, w = cam.frame_shape[0] // binning, cam.frame_shape[1] // binning
     assert s["grid"] == {"shape": [h, w], "binning": binning} and res.depth.shape == (h, w)
+    assert s["window"] == {"roi": list(cam.sensor.roi)}             # what `em3d score` matches the truth by
     assert s["method"] == method
     assert s["segments"] == [seg.to_dict() for seg in res.segments] and len(s["segments"]) == res.labels.max()
     for d, seg in zip(s["segments"], res.segments):
@@ -88,4 +89,5 @@ def test_summary_counts_finite_depths_and_carries_segments_of_a_built_result():
     for d, seg in zip(s["segments"], segs):                          # to_dict: the dataclass's fields
         assert _same(SegmentResult(**d).to_dict(), seg.to_dict())
     assert "maps" not in s and "cue" not in s and "camera" not in s  # arrays stay out of result.json
+    assert s["window"] is None                                       # no camera, no window known
     _plain(s)
