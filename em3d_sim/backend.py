@@ -1,9 +1,11 @@
 """The one place that imports Mitsuba and selects its variant.
 
 ``llvm_ad_mono_polarized`` is the variant (the spectral ones pass Stokes through an sRGB conversion
-that means nothing at 800 nm). Where the LLVM backend cannot start (no libLLVM >= 16), we fall back to
-``scalar_spectral_polarized`` with a warning: PyPI wheels ship no scalar mono polarized variant, and
-with the scene's spectra all flat, its luminance carries the same Stokes vector, only slower.
+that means nothing at 800 nm). Where drjit has no LLVM backend (no libLLVM >= 16 could be loaded), we
+fall back to ``scalar_spectral_polarized`` with a warning: PyPI wheels ship no scalar mono polarized
+variant, and with the scene's spectra all flat, its luminance carries the same Stokes vector, only
+slower. Any other failure to start the preferred variant (an interrupted start-up, a broken install)
+is an error, never a fallback, since the fallback's pixels differ; an interrupt propagates.
 Mitsuba keeps its variant per thread, so every render entry point calls :func:`mitsuba` first.
 """
 from __future__ import annotations
@@ -12,7 +14,8 @@ import threading
 import warnings
 from types import ModuleType
 
-import em3d_sim  # noqa: F401  (sets DRJIT_LIBLLVM_PATH before drjit loads)
+import em3d_sim  # (sets DRJIT_LIBLLVM_PATH before drjit loads)
+from em3d_core.errors import InputError
 
 PREFERRED_VARIANT = "llvm_ad_mono_polarized"
 FALLBACK_VARIANT = "scalar_spectral_polarized"
@@ -27,15 +30,23 @@ def mitsuba(*, threads: int | None = None) -> ModuleType:
 
     with _lock:
         if _chosen is None:
-            try:
-                mi.set_variant(PREFERRED_VARIANT)
-                import drjit as dr
-                dr.eval(mi.Float(1.0) + 1.0)  # forces the LLVM backend to start now
-                _chosen = PREFERRED_VARIANT
-            except Exception as exc:  # no usable libLLVM: drjit raises at variant selection
-                warnings.warn(f"Mitsuba variant {PREFERRED_VARIANT} unavailable ({exc}); falling back "
+            import drjit as dr
+
+            if not dr.has_backend(dr.JitBackend.LLVM):  # no usable libLLVM: the one case for the fallback
+                warnings.warn(f"Mitsuba variant {PREFERRED_VARIANT} unavailable (drjit's LLVM backend did not "
+                              f"start; libLLVM: {em3d_sim.LIBLLVM_PATH or 'none >= 16 found'}); falling back "
                               f"to {FALLBACK_VARIANT}, which is much slower", RuntimeWarning, stacklevel=2)
                 _chosen = FALLBACK_VARIANT
+            else:
+                try:
+                    mi.set_variant(PREFERRED_VARIANT)
+                    dr.eval(mi.Float(1.0) + 1.0)  # forces the LLVM backend to start now
+                except Exception as exc:  # never another variant: its pixels differ (KeyboardInterrupt passes)
+                    detail = str(exc).strip().splitlines()
+                    raise InputError(f"Mitsuba variant {PREFERRED_VARIANT} did not start ({type(exc).__name__}: "
+                                     f"{detail[0] if detail else 'no detail'}); not falling back to another "
+                                     f"variant, whose results differ") from None
+                _chosen = PREFERRED_VARIANT
     if mi.variant() != _chosen:
         mi.set_variant(_chosen)
     if threads is not None:
