@@ -123,6 +123,14 @@ def test_reconstruct_and_simulate_name_an_out_that_cannot_be_made(tmp_path, out)
     assert (tmp_path / "afile").read_text() == "user data"
 
 
+@pytest.mark.parametrize("out", ["afile/sub", "/proc/x"])
+def test_dataset_generate_names_an_out_that_cannot_be_made(tmp_path, out):
+    (tmp_path / "afile").write_text("user data")
+    target = str(tmp_path / out) if not out.startswith("/") else out
+    res = CliRunner().invoke(main, ["dataset", "generate", "--out", target, "--n", "1", "--quiet"])
+    _one_error_line(res, target, "cannot create")
+
+
 def test_score_names_an_out_that_cannot_be_made(tmp_path):
     sim, rec = tmp_path / "sim", tmp_path / "rec"
     z = np.full((4, 6), 0.6)

@@ -43,7 +43,7 @@ from typing import Any, Iterator, Protocol
 import numpy as np
 
 from em3d_core.errors import InputError
-from em3d_core.io import read_json, write_json
+from em3d_core.io import prepare_out_dir, read_json, write_json
 
 from em3d_sim.dataset.config import DatasetConfig, config_to_dict
 from em3d_sim.dataset.manifest import Manifest, folder_checksums, fsync_path, fsync_tree
@@ -301,10 +301,7 @@ def generate(cfg: DatasetConfig, out: str | Path, *, workers: int | None = None,
     if workers is not None and scheduler is not None:
         raise InputError("give either --workers or --scheduler, not both", field="--scheduler")
     library = resolve_library(cfg)
-    root = Path(out).resolve()
-    if root.exists() and not root.is_dir():
-        raise InputError("exists and is not a directory", path=root)
-    root.mkdir(parents=True, exist_ok=True)
+    root = prepare_out_dir(Path(out).resolve(), [], force=True)     # a file there, or no way to make it: refused
     with _exclusive(root):
         _prepare_root(root, cfg, library, force=force)
         manifest = Manifest(root)
