@@ -19,7 +19,7 @@ import sys
 
 import click
 
-from em3d_core.errors import InputError
+from em3d_core.errors import InputError, caused_by_interrupt
 
 #: core subcommands: (module under em3d_core.commands, click command attribute)
 CORE_COMMANDS = ("camera", "polarimetry", "reconstruct", "score")
@@ -80,14 +80,14 @@ class _Em3dGroup(click.Group):
             ctx.exit(130)
         except (click.ClickException, click.exceptions.Exit, click.exceptions.Abort):
             raise
-        except OSError as exc:
-            if exc.errno not in _USER_ERRNOS:
-                _report_bug(exc, ctx)
-                ctx.exit(1)
-            where = f"{exc.filename}: " if exc.filename else ""
-            click.echo(f"em3d: error: {where}{exc.strerror or exc}", err=True)
-            ctx.exit(2)
         except Exception as exc:
+            if caused_by_interrupt(exc):      # a SIGINT inside an import or a C extension, re-raised as another
+                click.echo("em3d: interrupted", err=True)
+                ctx.exit(130)
+            if isinstance(exc, OSError) and exc.errno in _USER_ERRNOS:
+                where = f"{exc.filename}: " if exc.filename else ""
+                click.echo(f"em3d: error: {where}{exc.strerror or exc}", err=True)
+                ctx.exit(2)
             _report_bug(exc, ctx)
             ctx.exit(1)
 

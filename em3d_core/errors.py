@@ -27,3 +27,19 @@ class InputError(ValueError):
 
 class OutputExistsError(InputError):
     """An output would overwrite something the user made; pass ``--force`` to allow it."""
+
+
+def caused_by_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` or an exception it was raised from or while handling is a KeyboardInterrupt.
+
+    A SIGINT inside an import or a C extension (drjit's start-up) often surfaces as another exception
+    (ImportError, SystemError, a NameError of a half-imported module) chained to the interrupt.
+    """
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False

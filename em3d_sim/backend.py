@@ -15,7 +15,7 @@ import warnings
 from types import ModuleType
 
 import em3d_sim  # (sets DRJIT_LIBLLVM_PATH before drjit loads)
-from em3d_core.errors import InputError
+from em3d_core.errors import InputError, caused_by_interrupt
 
 PREFERRED_VARIANT = "llvm_ad_mono_polarized"
 FALLBACK_VARIANT = "scalar_spectral_polarized"
@@ -42,6 +42,8 @@ def mitsuba(*, threads: int | None = None) -> ModuleType:
                     mi.set_variant(PREFERRED_VARIANT)
                     dr.eval(mi.Float(1.0) + 1.0)  # forces the LLVM backend to start now
                 except Exception as exc:  # never another variant: its pixels differ (KeyboardInterrupt passes)
+                    if caused_by_interrupt(exc):     # a SIGINT during drjit's start-up, surfacing as another error
+                        raise KeyboardInterrupt from exc
                     detail = str(exc).strip().splitlines()
                     raise InputError(f"Mitsuba variant {PREFERRED_VARIANT} did not start ({type(exc).__name__}: "
                                      f"{detail[0] if detail else 'no detail'}); not falling back to another "

@@ -177,6 +177,19 @@ def test_an_interrupt_is_one_line_exit_130(tmp_path):
     assert list(tmp_path.iterdir()) == []                        # no log: an interrupt is not a bug
 
 
+def test_an_error_that_an_interrupt_caused_is_an_interrupt(tmp_path):
+    """A SIGINT inside an import or a C extension surfaces as another exception chained to the
+    KeyboardInterrupt (drjit: "ImportError: Encountered an error while initializing the extension",
+    then a NameError): still an interrupt, not a bug."""
+    proc = _em3d_with(tmp_path, "\n    ".join([
+        "try:", "    raise KeyboardInterrupt", "except KeyboardInterrupt as ki:",
+        "    try:", "        raise ImportError('Encountered an error while initializing the extension.') from ki",
+        "    except ImportError:", "        raise NameError(\"name '_drjit_ext' is not defined\")"]))
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.strip() == "em3d: interrupted"
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_an_os_error_on_the_users_files_is_one_line_exit_2(tmp_path):
     """A file where a folder is expected (or no permission, a full disk): the user's to fix, not a bug."""
     (tmp_path / "afile").write_text("user data")

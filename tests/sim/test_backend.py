@@ -60,6 +60,21 @@ def test_an_interrupt_during_start_up_propagates(fresh, error):
     assert backend.FALLBACK_VARIANT not in fake.calls and backend._chosen is None
 
 
+def test_a_start_up_failure_that_an_interrupt_caused_is_an_interrupt(fresh):
+    """What a SIGINT in drjit's start-up gave: "SystemError: <built-in function __import__> returned a
+    result with an exception set", caused by the KeyboardInterrupt."""
+    backend, fake = fresh
+    try:
+        raise KeyboardInterrupt
+    except KeyboardInterrupt as ki:
+        error = SystemError("<built-in function __import__> returned a result with an exception set")
+        error.__cause__ = ki
+    fake.error = error
+    with pytest.raises(KeyboardInterrupt):
+        backend.mitsuba()
+    assert backend.FALLBACK_VARIANT not in fake.calls and backend._chosen is None
+
+
 def test_no_llvm_backend_falls_back_with_a_warning(fresh, monkeypatch):
     import drjit as dr
 
