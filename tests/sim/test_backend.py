@@ -75,6 +75,29 @@ def test_a_start_up_failure_that_an_interrupt_caused_is_an_interrupt(fresh):
     assert backend.FALLBACK_VARIANT not in fake.calls and backend._chosen is None
 
 
+def test_a_sigint_during_start_up_is_held_until_it_ends(fresh, monkeypatch):
+    """A SIGINT inside drjit's start-up left it half-initialized: "em3d: interrupted", then "Fatal
+    Python error: PyThreadState_Get" at exit (rc 134). The start-up now runs to its end first."""
+    import signal
+
+    backend, fake = fresh
+    done = []
+
+    def start(name: str) -> None:
+        fake.calls.append(name)
+        os.kill(os.getpid(), signal.SIGINT)
+        sum(range(100_000))                   # bytecodes enough for Python to run a signal handler
+        done.append(name)
+        raise RuntimeError("stop here")      # (a real start-up would go on to evaluate in the variant)
+
+    import mitsuba as mi
+    monkeypatch.setattr(mi, "set_variant", start)
+    with pytest.raises(KeyboardInterrupt):
+        backend.mitsuba()
+    assert done == [backend.PREFERRED_VARIANT]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_no_llvm_backend_falls_back_with_a_warning(fresh, monkeypatch):
     import drjit as dr
 
