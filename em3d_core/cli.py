@@ -70,8 +70,12 @@ class _Em3dGroup(click.Group):
         exceptions (usage errors, ``ctx.exit``) and ``SystemExit`` pass. Anything else is a bug: one
         line naming a log file that holds the traceback, exit status 1.
         """
+        import warnings
+
         try:
-            return super().invoke(ctx)
+            with warnings.catch_warnings():
+                warnings.showwarning = _warning_line
+                return super().invoke(ctx)
         except InputError as exc:
             click.echo(f"em3d: error: {exc}", err=True)
             ctx.exit(2)
@@ -90,6 +94,12 @@ class _Em3dGroup(click.Group):
                 ctx.exit(2)
             _report_bug(exc, ctx)
             ctx.exit(1)
+
+
+def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning for the command's user (a deprecated camera-file layout, a slower fallback) as one
+    line on stderr, without the source line Python's default format adds."""
+    click.echo(f"em3d: warning: {message}", err=True)
 
 
 #: OS errors that are the user's to fix (their paths, permissions, disk), not bugs

@@ -197,3 +197,32 @@ def test_an_os_error_on_the_users_files_is_one_line_exit_2(tmp_path):
     proc = _em3d_with(tmp_path, f"open({str(target)!r}, 'w')")
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.strip().splitlines() == [f"em3d: error: {target}: Not a directory"]
+
+
+def test_a_deprecated_camera_layout_is_one_warning_line_and_still_works(tmp_path):
+    """A camera file written before the settings were grouped by stage (every setting flat under
+    [reconstruction]) is read, with one warning line naming the file, and the frame is reconstructed."""
+    import tomllib
+
+    import tomli_w
+
+    from em3d_core.camera import camera_to_dict, preset_camera
+    from em3d_core.io import write_raw_png
+
+    cam = preset_camera("em3d-prototype").with_roi((1096, 896, 256, 256))
+    d = camera_to_dict(cam)
+    flat = {"method": d["reconstruction"].pop("method")}
+    for table in d["reconstruction"].values():
+        flat.update(table)
+    d["reconstruction"] = flat
+    old = tmp_path / "old_camera.toml"
+    old.write_text(tomli_w.dumps(d))
+    assert "window_px" in tomllib.loads(old.read_text())["reconstruction"]
+    yy, xx = np.mgrid[:256, :256]
+    write_raw_png(tmp_path / "raw.png", (1500 + 800 * np.sin(xx / 3.0) * np.cos(yy / 4.0)).astype(np.uint16))
+    res = CliRunner().invoke(main, ["reconstruct", str(tmp_path / "raw.png"), "--camera", str(old),
+                                    "--out", str(tmp_path / "rec"), "--no-figures"])
+    assert res.exit_code == 0, res.output
+    warn = [ln for ln in res.stderr.splitlines() if "warning" in ln]
+    assert len(warn) == 1 and warn[0].startswith("em3d: warning: ") and "old_camera.toml" in warn[0]
+    assert "deprecated" in warn[0] and (tmp_path / "rec" / "depth.exr").is_file()
