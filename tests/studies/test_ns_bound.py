@@ -38,6 +38,7 @@ def _fitted_indices(case, target_noise: np.ndarray, correlation: float) -> np.nd
                                       correlation=correlation).n_s for e in target_noise])
 
 
+@pytest.mark.slow         # 200 relief fits (~6 s): the study tool, run by make test-all
 def test_bound_matches_the_relief_fit_on_independent_window_noise(case):
     """200 draws of independent Gaussian noise on the K window log depths, each fitted by
     fit_relief_index (the reconstruction's estimator, ~20 ms a fit): the spread of the fitted n_s is
@@ -53,6 +54,7 @@ def test_bound_matches_the_relief_fit_on_independent_window_noise(case):
     assert abs(np.mean(n_fit) - case.n_true) < 4 * bound / np.sqrt(DRAWS)
 
 
+@pytest.mark.slow         # 200 relief fits (~6 s): the study tool, run by make test-all
 def test_bound_matches_the_relief_fit_on_overlapping_window_noise(case):
     """The windows overlap (96 px every 48 px): noise drawn as each window's squared-Hann average of a
     white field (4 px cells), scaled to sigma_w per window, correlates neighbours as window_correlation
