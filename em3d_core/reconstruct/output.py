@@ -7,6 +7,7 @@ import numpy as np
 
 from em3d_core.reconstruct.grid import grid_rays
 from em3d_core.reconstruct.result import ReconstructionResult
+from em3d_core.runtime import map_parallel
 
 __all__ = ["OUTPUT_FILES", "save_result"]
 
@@ -20,11 +21,10 @@ def save_result(result: ReconstructionResult, out_dir, *, force: bool = False, f
     ``pointcloud.ply`` and the stage figures (``figures/``) into ``out_dir``.
 
     The EXR files are uncompressed (lossless, like any EXR compression; ~4x faster to write than
-    ZIP). They and the point cloud are written on two threads while the figures are drawn.
+    ZIP). They, the point cloud and the figures are written side by side (:func:`em3d_core.runtime.map_parallel`).
     Refuses to overwrite existing outputs unless ``force``. Returns the ``result.json`` content.
     """
     import json
-    from concurrent.futures import ThreadPoolExecutor
 
     from em3d_core.io import prepare_out_dir, write_exr, write_json
     from em3d_core.pointcloud import depth_to_points, write_ply
@@ -52,12 +52,13 @@ def save_result(result: ReconstructionResult, out_dir, *, force: bool = False, f
         write_ply(out / "pointcloud.ply", pts, normals=np.nan_to_num(n[ok], nan=0.0),
                   comment=f"em3d reconstruct, method {result.method}, camera frame (OpenCV), metres")
 
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        files = [pool.submit(write_maps), pool.submit(write_points)]
-        if figures:
-            from em3d_core.recon_figures import save_stage_figures
-            summary["figures"] = [str(p.relative_to(out)) for p in save_stage_figures(result, out / "figures")]
-        for f in files:
-            f.result()
+    def draw_figures() -> list[str]:
+        from em3d_core.recon_figures import save_stage_figures
+        return [str(p.relative_to(out)) for p in save_stage_figures(result, out / "figures")]
+
+    # the figures (the longest job) first, beside the two files
+    done = map_parallel(lambda job: job(), ([draw_figures] if figures else []) + [write_maps, write_points])
+    if figures:
+        summary["figures"] = done[0]
     write_json(out / "result.json", summary)
     return summary
