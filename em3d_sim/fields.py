@@ -7,7 +7,6 @@ import math
 from typing import Any
 
 from em3d_core.errors import InputError
-from em3d_core.io import read_toml  # noqa: F401  (the scene and material readers' reader)
 
 
 def table(v: Any, key: str) -> dict:

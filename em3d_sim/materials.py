@@ -31,8 +31,9 @@ from typing import Any
 import numpy as np
 
 from em3d_core.errors import InputError
+from em3d_core.io import read_toml
 from em3d_core.material_id import MATERIALS_PATH
-from em3d_sim.fields import in_range, no_unknown, nonneg, positive, read_toml, table, text
+from em3d_sim.fields import in_range, no_unknown, nonneg, positive, table, text
 
 MODELS = ("diffuse_polarized", "plastic", "conductor", "dielectric")
 TEXTURES = ("noise", "checker", "image")

@@ -36,8 +36,9 @@ from pathlib import Path
 from typing import Any
 
 from em3d_core.errors import InputError
-from em3d_sim.fields import (flag, floats, in_range, integer, ints, no_unknown, nonneg, positive, positive_int,
-                             read_toml, table, text)
+from em3d_core.io import read_toml
+from em3d_sim.fields import (flag, floats, in_range, integer, ints, no_unknown, nonneg, positive, positive_int, table,
+                             text)
 from em3d_sim.materials import Material, load_library, resolve_material
 
 SHAPES = ("sphere", "box", "cylinder", "plane", "disk", "mesh")

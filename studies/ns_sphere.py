@@ -98,7 +98,7 @@ def centred_roi(size_px: int) -> tuple[int, int, int, int]:
 def scene_dict(setup: SphereSetup, n_true: float) -> dict[str, Any]:
     """The calibration sphere's scene TOML (parsed) with this setup's geometry, index and layers."""
     from benchmark.suites import apply_changes
-    from em3d_sim.fields import read_toml
+    from em3d_core.io import read_toml
 
     data = read_toml(SCENE, what="scene file")
     changes = {"objects.0.radius": setup.radius_m,
