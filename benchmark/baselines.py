@@ -9,6 +9,11 @@
   depth (Eq. S23), per segment.
 - ``em3d_paper``: the multi-stage fusion as the paper describes it.
 - ``em3d_improved``: the fusion with our improvements.
+- ``flat_cue_level``: a fronto-parallel plane over the whole frame at the median depth of the cue's
+  confident windows: what the cue's level alone gives, with no shape.
+- ``flat_true_level``: an oracle, the fronto-parallel plane at the true mean depth of the scored pixels
+  (added by the runner, which has the truth: :func:`flat_true_level`). Its relief error is the truth's
+  own relief: a method that does not beat it on ``shape.relief_error_mm`` has recovered no shape.
 
 Everything comes from the reconstruction's own stages (:mod:`em3d_core.reconstruct`: the intermediate
 maps of the paper-method result, its integrator): no stage is reimplemented here.
@@ -22,9 +27,14 @@ from typing import Any
 import numpy as np
 
 from em3d_core.camera import Camera
-from em3d_core.metrics import Recon
+from em3d_core.metrics import Recon, Truth
 
-METHODS = ("dh_raw", "dh_completed", "sfp_only", "em3d_paper", "em3d_improved")
+METHODS = ("flat_true_level", "flat_cue_level", "dh_raw", "dh_completed", "sfp_only", "em3d_paper",
+           "em3d_improved")
+#: the trivial baselines: a flat plane carries no shape
+FLAT_METHODS = ("flat_true_level", "flat_cue_level")
+#: the oracle whose relief error a method must beat to have recovered shape (``shape.beats_flat``)
+SHAPE_REFERENCE = "flat_true_level"
 
 
 @dataclass(frozen=True)
@@ -73,6 +83,38 @@ def nearest_cell_map(cells: np.ndarray, centres_v: np.ndarray, centres_u: np.nda
     return np.asarray(cells, float)[np.ix_(iv, iu)]
 
 
+def flat_recon(level_m: float, shape: tuple[int, int]) -> Recon:
+    """A fronto-parallel plane at depth ``level_m`` (metres) over a (H, W) grid: normals (0, 0, -1), the
+    camera frame's direction toward the camera; all NaN for a NaN level (no depth to give)."""
+    z = np.full(shape, float(level_m))
+    normals = np.broadcast_to(np.array([0.0, 0.0, -1.0]), shape + (3,)).copy()
+    if not np.isfinite(level_m):
+        normals[:] = np.nan
+    return Recon(z=z, normals=normals)
+
+
+def flat_true_level(truth: Truth, shape: tuple[int, int]) -> MethodOutput:
+    """The oracle flat baseline: the plane at the mean true depth of the scored pixels (metres)."""
+    scored = truth.mask & np.isfinite(truth.z)
+    level = float(np.mean(truth.z[scored])) if scored.any() else float("nan")
+    return MethodOutput(flat_recon(level, shape), 0.0, {"level_m": level})
+
+
+def beats_flat(metrics: dict[str, dict[str, Any]]) -> dict[str, float]:
+    """Per method: 1.0 where its relief error (``shape.relief_error_mm``) is below the oracle flat
+    plane's (:data:`SHAPE_REFERENCE`), i.e. it recovered shape; 0.0 otherwise (no depth counts as no
+    shape); empty without the reference."""
+    ref = metrics.get(SHAPE_REFERENCE)
+    if ref is None:
+        return {}
+    ref_err = float(ref["shape"]["relief_error_mm"])
+    out = {}
+    for m, mt in metrics.items():
+        err = float(mt["shape"]["relief_error_mm"])
+        out[m] = float(np.isfinite(err) and np.isfinite(ref_err) and err < ref_err)
+    return out
+
+
 def run_methods(raw: np.ndarray, camera: Camera, *, methods: tuple[str, ...] | None = None
                 ) -> dict[str, MethodOutput]:
     """Reconstruct ``raw`` with every method of :data:`METHODS` (or those named).
@@ -85,7 +127,7 @@ def run_methods(raw: np.ndarray, camera: Camera, *, methods: tuple[str, ...] | N
     from em3d_core.reconstruct import integrate_paper, reconstruct
     from em3d_core.sfp import normals_from_angles
 
-    wanted = tuple(methods or METHODS)
+    wanted = tuple(m for m in (methods or METHODS) if m != SHAPE_REFERENCE)   # (the runner has the truth)
     out: dict[str, MethodOutput] = {}
     t0 = time.perf_counter()
     paper = reconstruct(raw, camera, method="paper")
@@ -98,8 +140,12 @@ def run_methods(raw: np.ndarray, camera: Camera, *, methods: tuple[str, ...] | N
     rays = np.stack([x, y, np.ones_like(x)], axis=-1)
     rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
 
+    cue = paper.cue
+    if "flat_cue_level" in wanted:
+        level = float(np.median(cue.depth_m[cue.valid])) if cue.valid.any() else float("nan")
+        out["flat_cue_level"] = MethodOutput(flat_recon(level, shape), tim.get("depth_cue", float("nan")),
+                                             {"level_m": level, "coverage": float(paper.coverage)})
     if "dh_raw" in wanted:
-        cue = paper.cue
         z = nearest_cell_map(cue.depth_m, cue.centres_v, cue.centres_u, shape)
         out["dh_raw"] = MethodOutput(Recon(z=z), tim.get("depth_cue", float("nan")),
                                      {"coverage": float(paper.coverage)})

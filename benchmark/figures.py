@@ -15,7 +15,8 @@ import numpy as np
 from em3d_core.io import atomic_path
 from em3d_core.metrics import Recon, Truth, as_float, resample_truth
 
-METHOD_LABELS = {"dh_raw": "DH-PSF only (raw)", "dh_completed": "DH-PSF only (completed)",
+METHOD_LABELS = {"flat_true_level": "flat, true level (oracle)", "flat_cue_level": "flat, cue level",
+                 "dh_raw": "DH-PSF only (raw)", "dh_completed": "DH-PSF only (completed)",
                  "sfp_only": "SfP only (n=1.5)", "em3d_paper": "EM3D (paper)", "em3d_improved": "EM3D (improved)"}
 DPI = 80
 
@@ -103,7 +104,8 @@ def run_figures(out_dir: Path, name: str, truth: Truth, recons: dict[str, Recon]
         ax[0, j].set_title(METHOD_LABELS.get(m, m), fontsize=9)
         im = ax[1, j].imshow(np.where(g.mask, r.z - g.z, np.nan) * 1e3, cmap="coolwarm", vmin=-e, vmax=e)
         dm = metrics[m]["depth"]
-        ax[1, j].set_title(f"dz/z {100 * as_float(dm['normalized_error']):.3f} %, "
+        ax[1, j].set_title(f"dz/z {100 * as_float(dm['normalized_error']):.3f} %, relief "
+                           f"{as_float(metrics[m]['shape']['relief_error_mm']):.2f} mm, "
                            f"compl. {100 * as_float(dm['completeness']):.0f} %", fontsize=8)
         for a in ax[:, j]:
             a.set_xticks([])
@@ -138,7 +140,8 @@ def run_figures(out_dir: Path, name: str, truth: Truth, recons: dict[str, Recon]
 
 
 def sweep_figure(path: Path, variable: str, rows: list[dict[str, Any]],
-                 metrics: tuple[str, ...] = ("depth.normalized_error", "normals.mean_deg", "n_s_error")) -> None:
+                 metrics: tuple[str, ...] = ("depth.normalized_error", "shape.relief_error_mm",
+                                             "shape.normal_error_median_deg", "n_s_error")) -> None:
     """Errors against a swept variable: one panel per metric, one line per method.
 
     ``rows`` are summary rows of the sweep's runs (``x`` and ``methods[m]["flat"]``); ``n_s_error`` is

@@ -1,10 +1,13 @@
 """Accuracy gates: per-scene (and per-group) thresholds from ``benchmark/gates.toml``.
 
 The file is versioned with the code. Each table ``[SUITE.runs.RUN.METHOD]`` (or
-``[SUITE.groups.GROUP.METHOD]``) maps a metric of the flat summary (``depth.normalized_error``,
+``[SUITE.groups.GROUP.METHOD]``, or ``[SUITE.suite."all".METHOD]`` for the suite's statistics such as
+``median.shape.relief_error_mm``) maps a metric of the flat summary (``depth.normalized_error``,
 ``azimuth.accuracy``, ``objects.sphere.n_s_error``, a group's ``n_s_spread``...) to ``{max = X}`` or
-``{min = X}``. Thresholds are set from measurement with a margin and never loosened to make a run pass:
-a failing gate is a regression to report. A gate whose metric is missing or NaN fails.
+``{min = X}``. Thresholds are set from measurement with a margin. A failing gate is a regression to
+report; a change may move individual gates only where the suite as a whole improves
+(:func:`suite_rule`), and every moved gate is listed with its reason in the file's header. A gate whose
+metric is missing or NaN fails.
 """
 from __future__ import annotations
 
@@ -15,15 +18,19 @@ from typing import Any
 
 from em3d_core.errors import InputError
 from em3d_core.io import read_toml
+from em3d_core.metrics import as_float
 
 from benchmark.suites import Suite
 
 GATES_FILE = Path(__file__).with_name("gates.toml")
+#: the tables of a suite's gates: per run, per group, and over the whole suite (``suite."all"``: the
+#: median and 90th percentile of the headline metrics, :func:`benchmark.groups.suite_statistics`)
+GATE_KINDS = ("runs", "groups", "suite")
 
 
 @dataclass(frozen=True)
 class Gate:
-    """One threshold: ``where`` is ``runs/RUN`` or ``groups/GROUP``."""
+    """One threshold: ``where`` is ``runs/RUN``, ``groups/GROUP`` or ``suite/all``."""
 
     suite: str
     where: str
@@ -58,7 +65,7 @@ def load_gates(suite: str, *, path: Path = GATES_FILE) -> list[Gate]:
     """
     data = read_toml(path, what="gates file")
     gates = []
-    for kind in ("runs", "groups"):
+    for kind in GATE_KINDS:
         for where, methods in data.get(suite, {}).get(kind, {}).items():
             for method, metrics in methods.items():
                 for metric, spec in metrics.items():
@@ -88,7 +95,7 @@ def check_gates(suite: Suite, gates: list[Gate], path: Path) -> None:
     if not gates:
         raise InputError(f"holds no gate of suite {suite.name!r}"
                          + (f" or of {', '.join(map(repr, suite.includes))}" if suite.includes else ""), path=path)
-    wheres = {f"runs/{r.name}" for r in suite.runs} | {f"groups/{g.name}" for g in suite.groups}
+    wheres = {f"runs/{r.name}" for r in suite.runs} | {f"groups/{g.name}" for g in suite.groups} | {"suite/all"}
     if not any(g.where in wheres for g in gates):
         raise InputError(f"none of its {len(gates)} gates names a run or group of suite {suite.name!r} "
                          f"(e.g. {gates[0].where}; see em3d bench --list --suite {suite.name})", path=path)
@@ -107,18 +114,39 @@ def evaluate(gates: list[Gate], values: dict[str, dict[str, dict[str, float]]]) 
 
 #: what the measured gates watch, per method: metric -> (bound, relative margin, absolute margin).
 #: A max-gate is set to max(value * (1 + rel), value + abs); a min-gate to value - max(abs, rel * value)
-#: (never below 0).
+#: (never below 0). The improved method's azimuth is gated by :func:`azimuth_gate` instead.
 GATED_METRICS: dict[str, dict[str, tuple[str, float, float]]] = {
     "em3d_improved": {"depth.normalized_error": ("max", 0.5, 0.0005), "depth.completeness": ("min", 0.0, 0.05),
-                      "normals.mean_deg": ("max", 0.25, 1.0), "azimuth.accuracy": ("min", 0.0, 0.03),
+                      "normals.mean_deg": ("max", 0.25, 1.0), "shape.relief_error_mm": ("max", 0.5, 0.1),
+                      "shape.normal_error_median_deg": ("max", 0.25, 1.0),
                       "n_s_error": ("max", 0.5, 0.01), "n_s_wrong": ("max", 0.0, 0.0)},
     "em3d_paper": {"depth.normalized_error": ("max", 0.5, 0.0005), "depth.completeness": ("min", 0.0, 0.05),
-                   "normals.mean_deg": ("max", 0.25, 1.0)},
+                   "normals.mean_deg": ("max", 0.25, 1.0), "shape.relief_error_mm": ("max", 0.5, 0.1),
+                   "shape.normal_error_median_deg": ("max", 0.25, 1.0)},
     "dh_completed": {"depth.normalized_error": ("max", 0.5, 0.0005)},
 }
 GATED_GROUP_METRICS: dict[str, tuple[str, float, float]] = {
     "n_s_spread": ("max", 0.5, 0.005), "separation_min": ("min", 0.5, 0.0), "order_correct": ("min", 0.0, 0.0),
 }
+#: the suite statistics gated per method (``median.M`` and ``p90.M`` of the headline metrics, each a
+#: max-gate with this relative margin and absolute floor per metric)
+GATED_SUITE_METRICS: dict[str, tuple[float, float]] = {
+    "depth.normalized_error": (0.25, 0.0005), "shape.relief_error_mm": (0.25, 0.1),
+    "shape.normal_error_median_deg": (0.15, 1.0),
+}
+GATED_SUITE_METHODS = ("em3d_paper", "em3d_improved")
+#: an azimuth the method claims resolved must be right on at least this share of its pixels
+AZIMUTH_CLAIM_MIN_ACCURACY = 0.9
+
+
+def azimuth_gate(flat: dict[str, float]) -> tuple[str, str, float]:
+    """The azimuth gate of one run of a method that claims azimuths: ``shape.azimuth_accuracy_claimed
+    >= 0.9`` where it claims the azimuth resolved on some pixels, else ``shape.azimuth_claimed <= 0``
+    (the run is marked "azimuth not resolved": a claim appearing there fails until it is measured and
+    gated). Returns (metric, bound, threshold)."""
+    if as_float(flat.get("shape.azimuth_claimed")) > 0:
+        return "shape.azimuth_accuracy_claimed", "min", AZIMUTH_CLAIM_MIN_ACCURACY
+    return "shape.azimuth_claimed", "max", 0.0
 
 
 def _margin(value: float, bound: str, rel: float, absolute: float) -> float:
@@ -150,6 +178,9 @@ def propose_gates(summary: dict[str, Any]) -> str:
                     v = flat.get(k)
                     if isinstance(v, (int, float)) and math.isfinite(v):
                         rows.append(f'"{k}" = {{ {bound} = {_margin(float(v), bound, rel, ab):.4g} }}')
+            if method == "em3d_improved" and "shape.azimuth_claimed" in flat:
+                metric, bound, thr = azimuth_gate(flat)
+                rows.append(f'"{metric}" = {{ {bound} = {thr:g} }}')
             if rows:
                 lines += [f'[{suite}.runs."{run["name"]}".{method}]'] + rows + [""]
     for name, group in summary.get("groups", {}).items():
@@ -162,7 +193,47 @@ def propose_gates(summary: dict[str, Any]) -> str:
                     rows.append(f'"{metric}" = {{ {bound} = {_margin(float(v), bound, rel, ab):.4g} }}')
             if rows:
                 lines += [f'[{suite}.groups."{name}".{method}]'] + rows + [""]
+    for method in GATED_SUITE_METHODS:
+        stats = summary.get("statistics", {}).get(method, {})
+        rows = []
+        for metric, (rel, ab) in GATED_SUITE_METRICS.items():
+            for q in ("median", "p90"):
+                v = stats.get(f"{q}.{metric}")
+                if isinstance(v, (int, float)) and math.isfinite(v):
+                    rows.append(f'"{q}.{metric}" = {{ max = {_margin(float(v), "max", rel, ab):.4g} }}')
+        if rows:
+            lines += [f'[{suite}.suite."all".{method}]'] + rows + [""]
     return "\n".join(lines)
+
+
+def suite_rule(old: dict[str, dict[str, float]], new: dict[str, dict[str, float]], *,
+               methods: tuple[str, ...] = GATED_SUITE_METHODS) -> tuple[bool, list[str]]:
+    """The rule under which a change may move individual gates: over the suite, the median and the 90th
+    percentile of every headline metric (:data:`benchmark.groups.HEADLINE_METRICS`) are no worse for
+    each of ``methods``, and at least one is better.
+
+    Parameters
+    ----------
+    old, new : the ``statistics`` of two summaries of the same suite (before and after the change).
+
+    Returns
+    -------
+    (allowed, lines): the verdict and one line per compared statistic (``method stat: old -> new``).
+    """
+    from benchmark.groups import HEADLINE_METRICS, SUITE_PERCENTILES
+
+    lines, worse, better = [], False, False
+    for m in methods:
+        for metric in HEADLINE_METRICS:
+            for q in SUITE_PERCENTILES:
+                key = f"{q}.{metric}"
+                a, b = as_float(old.get(m, {}).get(key)), as_float(new.get(m, {}).get(key))
+                verdict = "better" if b < a else ("same" if b == a else "WORSE")
+                if not (b <= a):        # (NaN: not comparable, counts as worse)
+                    worse = True
+                better |= b < a
+                lines.append(f"{m} {key}: {a:.4g} -> {b:.4g} ({verdict})")
+    return (better and not worse), lines
 
 
 def tighten_gates(old: dict[str, Any], proposed: dict[str, Any]) -> dict[str, Any]:
@@ -179,7 +250,7 @@ def tighten_gates(old: dict[str, Any], proposed: dict[str, Any]) -> dict[str, An
         o_s, p_s = old.get(suite, {}), proposed.get(suite, {})
         if not isinstance(o_s, dict) or not isinstance(p_s, dict):
             continue
-        for kind in ("runs", "groups"):
+        for kind in GATE_KINDS:
             o_k, p_k = o_s.get(kind, {}), p_s.get(kind, {})
             for where in list(o_k) + [w for w in p_k if w not in o_k]:
                 o_w, p_w = o_k.get(where, {}), p_k.get(where, {})
@@ -211,7 +282,7 @@ def dumps_gates(gates: dict[str, Any], *, header: str) -> str:
     for suite, s in gates.items():
         if not isinstance(s, dict):
             continue
-        for kind in ("runs", "groups"):
+        for kind in GATE_KINDS:
             for where, methods in s.get(kind, {}).items():
                 for method, metrics in methods.items():
                     lines.append(f'[{suite}.{kind}."{where}".{method}]')
@@ -220,3 +291,29 @@ def dumps_gates(gates: dict[str, Any], *, header: str) -> str:
                         lines.append(f'"{metric}" = {{ {b} = {v:.4g} }}')
                     lines.append("")
     return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m benchmark.gates OLD/summary.json NEW/summary.json``: the suite rule's verdict (exit 0
+    when the new summary may move gates, 1 when not)."""
+    import sys
+
+    from em3d_core.io import read_json
+
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 2:
+        print("usage: python -m benchmark.gates OLD/summary.json NEW/summary.json", file=sys.stderr)
+        return 2
+    old, new = (read_json(a) for a in args)
+    if old.get("suite") != new.get("suite"):
+        print(f"the summaries are of different suites ({old.get('suite')} and {new.get('suite')})", file=sys.stderr)
+        return 2
+    allowed, lines = suite_rule(old.get("statistics", {}), new.get("statistics", {}))
+    print("\n".join(lines))
+    print(f"suite {new.get('suite')}: " + ("the suite improves: gates may move" if allowed
+                                           else "the suite does not improve on every headline statistic"))
+    return 0 if allowed else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,4 +1,5 @@
-"""Metrics over groups of runs: n_s repeatability (paper Fig. S17) and n_s separation (Fig. 4, S18)."""
+"""Metrics over groups of runs: n_s repeatability (paper Fig. S17), n_s separation (Fig. 4, S18), and
+the statistics of a whole suite (median and 90th percentile of the headline metrics per method)."""
 from __future__ import annotations
 
 import itertools
@@ -77,6 +78,46 @@ def distinct(objects_per_run: list[list[dict[str, Any]]]) -> dict[str, Any]:
             "material_accuracy": float(np.mean(verdicts)) if verdicts else float("nan"),
             "n_s_error_max": _nanmax(errs)}
 
+
+
+#: the headline metrics of every table and of the suite statistics: the paper's Delta z / z, the relief
+#: error and the median normal error (all errors: smaller is better)
+HEADLINE_METRICS = ("depth.normalized_error", "shape.relief_error_mm", "shape.normal_error_median_deg")
+#: the suite statistics' percentiles, named as in the gates (``median.METRIC``, ``p90.METRIC``)
+SUITE_PERCENTILES = {"median": 50.0, "p90": 90.0}
+
+
+def suite_statistics(flat_per_run: list[dict[str, dict[str, float]]],
+                     metrics: tuple[str, ...] = HEADLINE_METRICS + ("shape.relief_error_rel",)) -> dict[str, dict[str, float]]:
+    """Median and 90th percentile of each metric over a suite's runs, per method.
+
+    Parameters
+    ----------
+    flat_per_run : for each run, ``{method: flat metrics}``.
+    metrics : error metrics (smaller is better). A run where one is NaN (no depth, no normals) counts as
+        an infinite error: a method that gives nothing on a run is not let off by a NaN-ignoring median.
+        The percentiles are observed values (numpy's ``inverted_cdf``), so an infinity never becomes a NaN.
+
+    Returns
+    -------
+    ``{method: {"median.METRIC": x, "p90.METRIC": x, ..., "share_beats_flat": share of runs whose
+    shape.beats_flat is 1, "n_runs": n}}`` for every method of any run.
+    """
+    methods = sorted({m for run in flat_per_run for m in run})
+    out: dict[str, dict[str, float]] = {}
+    for m in methods:
+        rows = [run[m] for run in flat_per_run if m in run]
+        stats: dict[str, float] = {"n_runs": float(len(rows))}
+        for metric in metrics:
+            v = np.array([as_float(r.get(metric)) for r in rows])
+            v = np.where(np.isfinite(v), v, np.inf)
+            for name, q in SUITE_PERCENTILES.items():
+                stats[f"{name}.{metric}"] = float(np.percentile(v, q, method="inverted_cdf")) if v.size else float("nan")
+        flags = [as_float(r.get("shape.beats_flat")) for r in rows]
+        flags = [f for f in flags if np.isfinite(f)]
+        stats["share_beats_flat"] = float(np.mean(flags)) if flags else float("nan")
+        out[m] = stats
+    return out
 
 
 def _nanmax(v: list[float]) -> float:

@@ -6,6 +6,7 @@ from typing import Any
 
 from em3d_core.io import atomic_path
 
+from benchmark.baselines import FLAT_METHODS
 from benchmark.figures import METHOD_LABELS
 
 #: the paper's quantitative claims: key -> (figure, metric, bound, threshold, paper's words)
@@ -80,21 +81,49 @@ def claims_table(summary: dict[str, Any]) -> list[str]:
 
 
 def run_table(run: dict[str, Any]) -> list[str]:
-    """Markdown table of one run: one row per method."""
-    lines = ["| method | dz/z (%) | AbsRel | RMSE (mm) | completeness (%) | normal mean / median (deg) | "
-             "< 11.25 / 22.5 / 30 deg (%) | azimuth correct (%) | n_s per object | time (s) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    """Markdown table of one run: one row per method, the headline metrics (dz/z, relief error, median
+    normal error) first, then a line naming the methods that recovered no shape."""
+    lines = ["| method | dz/z (%) | relief error (mm) | relief / range (%) | normal median (deg) | "
+             "< 11.25 / 22.5 / 30 deg (%) | azimuth correct (%) | azimuth claimed (%) | RMSE (mm) | "
+             "completeness (%) | n_s per object | time (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for m, row in run["methods"].items():
         f = row["flat"]
         ns = ", ".join(f"{o['name']} {_fmt(o.get('n_s'), 1, 3)} (true {_fmt(o.get('ior'), 1, 3)}, "
-                       f"{o.get('material_verdict')})" for o in row["metrics"].get("objects", []) if o.get("score"))
+                       f"{o.get('material_verdict')})" for o in row["metrics"].get("objects", [])
+                       if o.get("score") and m in EM3D_METHODS)
         within = " / ".join(_fmt(f.get(k), 100, 1) for k in ("normals.within_11.25_deg", "normals.within_22.5_deg",
                                                              "normals.within_30_deg"))
         lines.append(f"| {METHOD_LABELS.get(m, m)} | {_fmt(f.get('depth.normalized_error'), 100)} | "
-                     f"{_fmt(f.get('depth.abs_rel'), 1, 5)} | {_fmt(f.get('depth.rmse_mm'), 1, 2)} | "
-                     f"{_fmt(f.get('depth.completeness'), 100, 1)} | {_fmt(f.get('normals.mean_deg'), 1, 2)} / "
-                     f"{_fmt(f.get('normals.median_deg'), 1, 2)} | {within} | {_fmt(f.get('azimuth.accuracy'), 100, 1)} | "
+                     f"{_fmt(f.get('shape.relief_error_mm'), 1, 2)} | {_fmt(f.get('shape.relief_error_rel'), 100, 1)} | "
+                     f"{_fmt(f.get('shape.normal_error_median_deg'), 1, 1)} | {within} | "
+                     f"{_fmt(f.get('shape.azimuth_accuracy'), 100, 1)} | {_fmt(f.get('shape.azimuth_claimed'), 100, 0)} | "
+                     f"{_fmt(f.get('depth.rmse_mm'), 1, 2)} | {_fmt(f.get('depth.completeness'), 100, 1)} | "
                      f"{ns or '-'} | {_fmt(row.get('seconds'), 1, 2)} |")
+    flat = [m for m, row in run["methods"].items() if row["flat"].get("shape.beats_flat") == 0.0
+            and m not in FLAT_METHODS]
+    if flat:
+        lines += ["", "No shape recovered (relief error not below the flat plane at the true level): "
+                  + ", ".join(METHOD_LABELS.get(m, m) for m in flat) + "."]
+    return lines
+
+
+def statistics_table(summary: dict[str, Any]) -> list[str]:
+    """Markdown rows: per method, the median and 90th percentile of the headline metrics over the suite's
+    runs and the share of runs where it recovered shape (:func:`benchmark.groups.suite_statistics`)."""
+    stats = summary.get("statistics") or {}
+    if not stats:
+        return []
+    lines = ["| method | runs | dz/z median / p90 (%) | relief error median / p90 (mm) | "
+             "normal median: median / p90 (deg) | runs with shape (%) |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for m, st in stats.items():
+        cols = []
+        for metric, scale, digits in (("depth.normalized_error", 100, 3), ("shape.relief_error_mm", 1, 2),
+                                      ("shape.normal_error_median_deg", 1, 1)):
+            cols.append(f"{_fmt(st.get('median.' + metric), scale, digits)} / {_fmt(st.get('p90.' + metric), scale, digits)}")
+        lines.append(f"| {METHOD_LABELS.get(m, m)} | {_fmt(st.get('n_runs'), 1, 0)} | {' | '.join(cols)} | "
+                     f"{_fmt(st.get('share_beats_flat'), 100, 0) if m not in FLAT_METHODS else '-'} |")
     return lines
 
 
@@ -115,6 +144,12 @@ def write_report(path: Path, summary: dict[str, Any]) -> None:
            ""]
     if failed:
         out += ["## Failed gates", ""] + [f"- `{v['gate']}`: value {_fmt(v['value'], 1, 5)}" for v in failed] + [""]
+    stats = statistics_table(s)
+    if stats:
+        out += ["## Over the suite", "",
+                "Median and 90th percentile over the runs; a run where a method gives no value counts as an "
+                "infinite error. The relief error is the RMS depth error after removing each object's mean "
+                "offset; the flat plane at the true level scores the truth's own relief.", ""] + stats + [""]
     claims = claims_table(s)
     if claims:
         out += ["## The paper's numbers beside ours", "",

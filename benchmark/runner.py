@@ -102,7 +102,7 @@ def run_one(run: Run, opts: BenchOptions) -> dict[str, Any]:
     from em3d_core.camera import load_camera
     from em3d_core.io import read_raw
 
-    from benchmark.baselines import run_methods
+    from benchmark.baselines import SHAPE_REFERENCE, beats_flat, flat_true_level, run_methods
     from benchmark.figures import run_figures
 
     row: dict[str, Any] = {"name": run.name, "scene": run.scene, "variable": run.variable, "x": run.x,
@@ -121,12 +121,17 @@ def run_one(run: Run, opts: BenchOptions) -> dict[str, Any]:
     camera = load_camera(sim_dir / "camera.toml")
     truth = load_truth(sim_dir)
     outputs = run_methods(raw, camera, methods=opts.methods)
+    if opts.methods is None or SHAPE_REFERENCE in opts.methods:
+        shape = next(iter(outputs.values())).recon.z.shape if outputs else truth.z.shape
+        outputs = {SHAPE_REFERENCE: flat_true_level(truth, shape), **outputs}
     row["methods"] = {}
-    metrics = {}
+    metrics = {m: score_arrays(o.recon, truth) for m, o in outputs.items()}
+    shaped = beats_flat(metrics)
     for m, o in outputs.items():
-        mt = score_arrays(o.recon, truth)
-        metrics[m] = mt
-        row["methods"][m] = {"metrics": mt, "flat": flat_metrics(mt), "seconds": o.seconds, "info": o.info}
+        flat = flat_metrics(metrics[m])
+        if m in shaped:
+            flat["shape.beats_flat"] = shaped[m]
+        row["methods"][m] = {"metrics": metrics[m], "flat": flat, "seconds": o.seconds, "info": o.info}
     main = outputs.get("em3d_improved") or next(iter(outputs.values()))
     row["dcd"] = main.info.get("dcd")
     row["coverage"] = main.info.get("coverage")
@@ -165,9 +170,17 @@ def group_summary(suite: Suite, rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def gate_values(rows: list[dict[str, Any]], groups: dict[str, Any]) -> dict[str, dict[str, dict[str, float]]]:
-    """The flat values the gates look at: ``{"runs/NAME": {method: flat}, "groups/NAME": {method: {...}}}``."""
-    values: dict[str, dict[str, dict[str, float]]] = {}
+def suite_summary(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """The suite statistics of the runs that ran (:func:`benchmark.groups.suite_statistics`)."""
+    return group_metrics.suite_statistics([{m: v["flat"] for m, v in r.get("methods", {}).items()}
+                                           for r in rows if r.get("methods")])
+
+
+def gate_values(rows: list[dict[str, Any]], groups: dict[str, Any],
+                statistics: dict[str, dict[str, float]] | None = None) -> dict[str, dict[str, dict[str, float]]]:
+    """The flat values the gates look at: ``{"runs/NAME": {method: flat}, "groups/NAME": {method: {...}},
+    "suite/all": {method: {"median.METRIC": ...}}}``."""
+    values: dict[str, dict[str, dict[str, float]]] = {"suite/all": dict(statistics or {})}
     for r in rows:
         values[f"runs/{r['name']}"] = {m: dict(v["flat"], dcd=as_float(v.get("info", {}).get("dcd")))
                                        for m, v in r.get("methods", {}).items()}
@@ -231,10 +244,12 @@ def run_suite(suite: Suite, opts: BenchOptions, *, progress: bool = True,
     bar.close()
     ordered = [rows[r.name] for r in suite.runs]
     groups = group_summary(suite, ordered)
-    verdicts = evaluate(gates, gate_values(ordered, groups))     # an included suite's gates hold here too
+    statistics = suite_summary(ordered)
+    verdicts = evaluate(gates, gate_values(ordered, groups, statistics))   # an included suite's gates hold here too
     errors = [r for r in ordered if r.get("error")]
     summary: dict[str, Any] = {
         "suite": suite.name, "description": suite.description, "runs": ordered, "groups": groups,
+        "statistics": statistics,
         "gates": [v.to_dict() for v in verdicts], "passed": all(v.passed for v in verdicts) and not errors,
         "errors": [{"run": r["name"], "error": r["error"]} for r in errors],
         "versions": versions(), "simulated": sum(1 for r in ordered if r.get("cached") is False),

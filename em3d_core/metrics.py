@@ -32,6 +32,12 @@ WRONG_INDEX = 0.03
 #: (:func:`dolp_index`): below, Eq. 2 barely depends on the index; above, the renderer's pixel
 #: footprints straddle the object's silhouette
 DOLP_INDEX_ZENITH_DEG = (20.0, 75.0)
+#: an object whose simulated DoLP (median over its pixels) is below this has no polarization to read an
+#: azimuth from: the shape metrics' azimuth accuracy leaves it out (the sensor's DoLP noise is ~0.01)
+MIN_AZIMUTH_DOLP = 0.01
+#: percentiles of an object's true depth whose difference is its depth range (the scale of
+#: ``relief_error_rel``; robust to the few silhouette pixels)
+RELIEF_RANGE_PERCENTILES = (1.0, 99.0)
 #: the material name the simulator records for an inline (unnamed) material: no verdict for it
 INLINE_MATERIAL = "inline"
 _PURE = 1.0 - 1e-6
@@ -66,7 +72,8 @@ class Recon:
     ----------
     z : (H, W) float, metres, NaN where there is no depth.
     normals : (H, W, 3) float or None; NaN where none.
-    segments : per-segment dicts (``n_s``, ``material`` guess, ``pixels``, optional ``label``).
+    segments : per-segment dicts (``n_s``, ``material`` guess, ``pixels``, optional ``label`` and
+        ``azimuth_resolved``: the method claims its azimuth ambiguity resolved there).
     labels : (H, W) int or None, segment label per pixel (-1 none) matching ``segments[i]["label"]``.
     """
 
@@ -197,6 +204,64 @@ def depth_metrics(z: np.ndarray, z_true: np.ndarray, mask: np.ndarray) -> dict[s
     return out
 
 
+def relief_metrics(z: np.ndarray, z_true: np.ndarray, object_id: np.ndarray, mask: np.ndarray,
+                   ids: list[int] | None = None) -> dict[str, Any]:
+    """Shape of the depth, its absolute level aside: the relief error of each object and of all.
+
+    Each object's error ``z - z_true`` has its mean (the object's level offset) removed; the relief
+    error is the RMS of the rest. So a flat plane at any depth scores the truth's own relief RMS (the
+    standard deviation of ``z_true`` over the object's pixels with a depth), and only a reconstruction
+    that recovers shape scores below it.
+
+    Parameters
+    ----------
+    z, z_true : (H, W) float, metres (``z`` NaN where none).
+    object_id : (H, W) int, truth object per pixel (-1 none); mask : (H, W) bool, scored pixels.
+    ids : the objects to score (default every id >= 0 in ``object_id``).
+
+    Returns
+    -------
+    dict with ``objects`` (id -> ``relief_error_mm``, ``relief_error_rel`` = relief error / the object's
+    depth range, ``depth_range_mm`` = the spread of its true depth between the
+    :data:`RELIEF_RANGE_PERCENTILES`, ``n``) and the pooled ``relief_error_mm`` (RMS over every
+    object's offset-free residuals), ``relief_error_rel`` (pooled error / pixel-weighted mean range),
+    ``depth_range_mm`` and ``n``. NaN where an object has no pixel with a depth.
+    """
+    scored = np.asarray(mask, bool) & np.isfinite(z_true)
+    ok = scored & np.isfinite(z)
+    if ids is None:
+        ids = [int(k) for k in np.unique(object_id[scored]) if k >= 0]
+    per: dict[int, dict[str, float]] = {}
+    sq, ranges, counts = [], [], []
+    lo_p, hi_p = RELIEF_RANGE_PERCENTILES
+    for k in ids:
+        px = ok & (object_id == k)
+        n = int(px.sum())
+        if n == 0:
+            per[k] = {"relief_error_mm": float("nan"), "relief_error_rel": float("nan"),
+                      "depth_range_mm": float("nan"), "n": 0}
+            continue
+        d = z[px] - z_true[px]
+        r = d - d.mean()
+        lo, hi = np.percentile(z_true[px], [lo_p, hi_p])
+        rng = float(hi - lo)
+        rms = float(np.sqrt(np.mean(r * r)))
+        per[k] = {"relief_error_mm": rms * 1e3, "relief_error_rel": rms / rng if rng > 0 else float("inf"),
+                  "depth_range_mm": rng * 1e3, "n": n}
+        sq.append(float(np.sum(r * r)))
+        ranges.append(rng * n)
+        counts.append(n)
+    total = int(sum(counts))
+    if total == 0:
+        return {"objects": per, "relief_error_mm": float("nan"), "relief_error_rel": float("nan"),
+                "depth_range_mm": float("nan"), "n": 0}
+    rms = float(np.sqrt(sum(sq) / total))
+    mean_range = float(sum(ranges) / total)
+    return {"objects": per, "relief_error_mm": rms * 1e3,
+            "relief_error_rel": rms / mean_range if mean_range > 0 else float("inf"),
+            "depth_range_mm": mean_range * 1e3, "n": total}
+
+
 def normal_metrics(n: np.ndarray, n_true: np.ndarray, mask: np.ndarray, *,
                    thresholds_deg: tuple[float, ...] = ANGLE_THRESHOLDS_DEG) -> dict[str, float]:
     """Angular error between normals over the scored pixels where both are finite.
@@ -284,10 +349,21 @@ def match_segments(labels: np.ndarray | None, segments: list[dict[str, Any]], ob
     return out
 
 
+def claimed_mask(recon: Recon) -> np.ndarray:
+    """(H, W) bool: the pixels of the segments whose azimuth the reconstruction claims resolved
+    (``azimuth_resolved`` true in their segment dict); all false without a label map."""
+    if recon.labels is None:
+        return np.zeros(recon.z.shape, dtype=bool)
+    claimed = [int(seg.get("label", i)) for i, seg in enumerate(recon.segments) if seg.get("azimuth_resolved")]
+    return np.isin(np.asarray(recon.labels), claimed) if claimed else np.zeros(recon.z.shape, dtype=bool)
+
+
 def object_metrics(recon: Recon, truth: Truth) -> list[dict[str, Any]]:
     """Per truth object: depth errors on its pixels, n_s (pixel-weighted over its segments) and its
     error against the object's true index (``n_s_error``) and against the index its simulated DoLP
-    holds (``n_s_dolp``, ``n_s_error_dolp``; NaN without one), and the material verdict.
+    holds (``n_s_dolp``, ``n_s_error_dolp``; NaN without one), and the material verdict; its shape
+    metrics (:func:`relief_metrics`' ``relief_error_mm``, ``relief_error_rel``, ``depth_range_mm``; the
+    normal and azimuth ones of :func:`shape_metrics`) and the median DoLP the simulation holds there.
 
     ``material_verdict`` is ``"correct"`` when the guessed material name equals the object's,
     ``"unknown"`` when the reconstruction said so (or gave no guess), ``"wrong"`` otherwise, and
@@ -296,6 +372,9 @@ def object_metrics(recon: Recon, truth: Truth) -> list[dict[str, Any]]:
     """
     matches = match_segments(recon.labels, recon.segments, truth.object_id, truth.objects,
                              truth.mask)
+    relief = relief_metrics(recon.z, truth.z, truth.object_id, truth.mask,
+                            [int(o["id"]) for o in truth.objects])["objects"]
+    claimed = claimed_mask(recon)
     rows = []
     for obj in truth.objects:
         k = int(obj["id"])
@@ -305,6 +384,9 @@ def object_metrics(recon: Recon, truth: Truth) -> list[dict[str, Any]]:
         d = depth_metrics(recon.z, truth.z, px)
         row.update(normalized_depth_error=d["normalized_error"], completeness=d["completeness"],
                    rmse_mm=d["rmse_mm"], pixels=d["n_scored"])
+        row.update({key: relief[k][key] for key in ("relief_error_mm", "relief_error_rel", "depth_range_mm")})
+        row.update(_shape_of_normals(recon, truth, px, claimed))
+        row["dolp_median"] = as_float(obj.get("dolp_median"))
         segs = [recon.segments[i] for i in matches.get(k, [])]
         # an index the reconstruction could not fit (n_s_resolved false: it reports the assumed one)
         # is no estimate: it must neither pass a spread gate nor count as a material identification
@@ -330,6 +412,49 @@ def object_metrics(recon: Recon, truth: Truth) -> list[dict[str, Any]]:
     return rows
 
 
+def _shape_of_normals(recon: Recon, truth: Truth, px: np.ndarray, claimed: np.ndarray) -> dict[str, float]:
+    """The normal and azimuth parts of the shape metrics over the pixels ``px``: the median normal error,
+    the share under 11.25 degrees, the azimuth accuracy, the share of the azimuth pixels the method
+    claims resolved (``azimuth_claimed``) and the accuracy on those (``azimuth_accuracy_claimed``)."""
+    nan = float("nan")
+    if recon.normals is None:
+        return {"normal_error_median_deg": nan, "normal_within_11.25_deg": nan, "azimuth_accuracy": nan,
+                "azimuth_claimed": 0.0, "azimuth_accuracy_claimed": nan}
+    nm = normal_metrics(recon.normals, truth.normals, px, thresholds_deg=(11.25,))
+    az = azimuth_accuracy(recon.normals, truth.normals, px)
+    az_claimed = azimuth_accuracy(recon.normals, truth.normals, px & claimed)
+    return {"normal_error_median_deg": nm["median_deg"], "normal_within_11.25_deg": nm["within_11.25_deg"],
+            "azimuth_accuracy": az["accuracy"],
+            "azimuth_claimed": az_claimed["n"] / az["n"] if az["n"] else 0.0,
+            "azimuth_accuracy_claimed": az_claimed["accuracy"]}
+
+
+def shape_metrics(recon: Recon, truth: Truth) -> dict[str, float]:
+    """The headline shape metrics of a reconstruction, beside the paper's Delta z / z.
+
+    Over the scored objects: the pooled relief error (:func:`relief_metrics`: level offsets removed
+    per object; ``relief_error_mm``, ``relief_error_rel``, ``depth_range_mm``), the median normal error and
+    the share under 11.25 degrees (``normal_error_median_deg``, ``normal_within_11.25_deg``), and the
+    azimuth accuracy over the objects with a DoLP (median simulated DoLP at least :data:`MIN_AZIMUTH_DOLP`;
+    every object where the simulation recorded none), with the share of those pixels whose azimuth the
+    method claims resolved (``azimuth_claimed``; 0 = "azimuth not resolved") and the accuracy there
+    (``azimuth_accuracy_claimed``, NaN without a claim).
+    """
+    scored = [o for o in truth.objects if o.get("score", True)]
+    ids = [int(o["id"]) for o in scored]
+    px = truth.mask & np.isin(truth.object_id, ids)
+    rel = relief_metrics(recon.z, truth.z, truth.object_id, truth.mask, ids)
+    polarized = [int(o["id"]) for o in scored if not as_float(o.get("dolp_median")) < MIN_AZIMUTH_DOLP]
+    claimed = claimed_mask(recon)
+    normals = _shape_of_normals(recon, truth, px, claimed)
+    azim = _shape_of_normals(recon, truth, truth.mask & np.isin(truth.object_id, polarized), claimed)
+    out = {k: rel[k] for k in ("relief_error_mm", "relief_error_rel", "depth_range_mm")}
+    out.update(normal_error_median_deg=normals["normal_error_median_deg"],
+               **{"normal_within_11.25_deg": normals["normal_within_11.25_deg"]})
+    out.update({k: azim[k] for k in ("azimuth_accuracy", "azimuth_claimed", "azimuth_accuracy_claimed")})
+    return out
+
+
 def score_arrays(recon: Recon, truth: Truth, *, min_zenith_deg: float = MIN_AZIMUTH_ZENITH_DEG
                  ) -> dict[str, Any]:
     """Every metric of ``em3d score`` for one reconstruction (see the module docstring).
@@ -338,7 +463,8 @@ def score_arrays(recon: Recon, truth: Truth, *, min_zenith_deg: float = MIN_AZIM
 
     Returns
     -------
-    dict with ``depth`` (:func:`depth_metrics`), ``normals`` (:func:`normal_metrics`), ``azimuth``
+    dict with ``depth`` (:func:`depth_metrics`), ``shape`` (:func:`shape_metrics`), ``normals``
+    (:func:`normal_metrics`), ``azimuth``
     (:func:`azimuth_accuracy`), ``objects`` (:func:`object_metrics`), ``material_accuracy`` (share of
     objects with a named material identified correctly) and ``grid``.
     """
@@ -348,6 +474,7 @@ def score_arrays(recon: Recon, truth: Truth, *, min_zenith_deg: float = MIN_AZIM
         "grid": {"recon_shape": list(shape), "truth_shape": list(truth.z.shape),
                  "resampled": shape != truth.z.shape},
         "depth": depth_metrics(recon.z, t.z, t.mask),
+        "shape": shape_metrics(recon, t),
     }
     if recon.normals is not None:
         out["normals"] = normal_metrics(recon.normals, t.normals, t.mask)
@@ -391,7 +518,7 @@ def dolp_index(dolp: np.ndarray, zenith_rad: np.ndarray, *, ns_min: float = 1.05
 # ------------------------------------------------------------------------------------------- I/O
 def _objects_dolp_index(d: Path, normals: np.ndarray, ids: np.ndarray, mask: np.ndarray,
                         objects: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """``objects`` with ``n_s_dolp`` (:func:`dolp_index` of each object's pixels) from the simulation's
+    """``objects`` with ``n_s_dolp`` (:func:`dolp_index` of each object's pixels) and ``dolp_median`` from the simulation's
     noiseless pinhole Stokes (``stokes.exr`` S0, S1, S2) and the true zeniths about the camera's rays
     (``camera.toml``); the objects unchanged where either file is missing."""
     if not ((d / "stokes.exr").is_file() and (d / "camera.toml").is_file()):
@@ -410,7 +537,8 @@ def _objects_dolp_index(d: Path, normals: np.ndarray, ids: np.ndarray, mask: np.
     out = []
     for obj in objects:
         px = (ids == int(obj["id"])) & mask
-        out.append({**obj, "n_s_dolp": dolp_index(dolp[px], zenith[px])})
+        out.append({**obj, "n_s_dolp": dolp_index(dolp[px], zenith[px]),
+                    "dolp_median": float(np.nanmedian(dolp[px])) if np.isfinite(dolp[px]).any() else float("nan")})
     return out
 
 
@@ -500,13 +628,14 @@ def flat_metrics(metrics: dict[str, Any]) -> dict[str, float]:
     """The scalar metrics of :func:`score_arrays` as one flat dict (``depth.normalized_error``, ...)
     plus per-object ``objects.<name>.n_s`` etc., for tables and gates."""
     flat: dict[str, float] = {}
-    for group in ("depth", "normals", "azimuth"):
+    for group in ("depth", "shape", "normals", "azimuth"):
         for k, v in metrics.get(group, {}).items():
             flat[f"{group}.{k}"] = v
     flat["material_accuracy"] = metrics.get("material_accuracy", float("nan"))
     for o in metrics.get("objects", []):
         for k in ("n_s", "n_s_error", "n_s_wrong", "n_s_dolp", "n_s_error_dolp", "normalized_depth_error",
-                  "completeness"):
+                  "completeness", "relief_error_mm", "relief_error_rel", "normal_error_median_deg",
+                  "azimuth_accuracy", "azimuth_claimed", "azimuth_accuracy_claimed"):
             flat[f"objects.{o['name']}.{k}"] = o.get(k, float("nan"))
     return flat
 

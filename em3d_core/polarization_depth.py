@@ -198,6 +198,11 @@ class SignedDepth:
         best surface for the *hard* signs ``sign(s)``: small when the signed normals are those of a
         surface, large for a wrong polarization family (its signed field has no potential).
     log_depth_hard : (h, w) log Z of that hard-sign surface, NaN outside the mask.
+    sign_evidence : with ``sign_test``: how much better the cue's depths fit the surface of the hard
+        signs than the surface of the opposite signs (the mirrored azimuths), as the difference of their
+        prior chi-square (``sum prior_weight (log z - prior)^2``, each surface re-solved from the data and
+        prior rows with its signs fixed). Positive: the data prefer the solved signs; in units of the
+        prior's variance, so 9 is a 3-sigma preference. NaN without a prior or without the test.
     """
 
     log_depth: np.ndarray
@@ -205,6 +210,7 @@ class SignedDepth:
     misfit: float
     integrability: float = float("nan")
     log_depth_hard: np.ndarray | None = None
+    sign_evidence: float = float("nan")
 
 
 def _append_sign_targets(row0: int, ii: np.ndarray, n: int, target: np.ndarray, weight: np.ndarray,
@@ -227,7 +233,7 @@ def solve_signed_depth(mask: np.ndarray, dolp: np.ndarray, phi0: np.ndarray, x: 
                        prior_log_depth: np.ndarray, prior_weight: np.ndarray,
                        pixel_weight: np.ndarray | None = None, sign_smoothness: float = 1.0,
                        convexity_weight: float = 0.0, contour_weight: float = 0.0, blur_px: float = 2.0,
-                       dolp_noise: float = 0.005, integrability: bool = True,
+                       dolp_noise: float = 0.005, integrability: bool = True, sign_test: bool = False,
                        max_zenith_rad: float = np.radians(80.0)) -> SignedDepth:
     """Joint least-squares log depth and azimuth sign of one segment (see the module docstring).
 
@@ -251,6 +257,7 @@ def solve_signed_depth(mask: np.ndarray, dolp: np.ndarray, phi0: np.ndarray, x: 
         ``cos^2(a_i, grad DoLP_i)`` x ``|grad|^2 / (|grad|^2 + g0^2)``; 0 = off. Pixels past the
         blurred DoLP peak of a contour (negative DoLP curvature) give no vote.
     integrability : also compute :attr:`SignedDepth.integrability` (a second factorization).
+    sign_test : also compute :attr:`SignedDepth.sign_evidence` (that factorization, two solves).
     dolp_noise : DoLP noise level of the reliability weights (:func:`dolp_reliability`).
     blur_px : reach (solve-grid pixels) of the optical blur of the polarization (the DH PSF's lobes);
         no convexity vote within it of the mask's edge, where the DoLP falls toward the neighbour's.
@@ -424,21 +431,34 @@ def solve_signed_depth(mask: np.ndarray, dolp: np.ndarray, phi0: np.ndarray, x: 
     if pz.size:
         pred = A[prior_rows[0]:prior_rows[1]] @ sol
         misfit = float(np.sum(pw * (pred - pz) ** 2) / np.sum(pw))
-    if not integrability:
+    if not (integrability or sign_test):
         return SignedDepth(logz, sign, misfit)
-    # integrability of the hard signs: w re-solved with s = sign(s) fixed (data + prior rows)
+    # the hard signs' surface: w re-solved with s = sign(s) fixed (data + prior rows)
     data = np.concatenate(is_data)
     s_hard = np.where(sol[n:] >= 0, 1.0, -1.0)
     Aw = A[:, :n].tocsr()
-    b2 = bvec - A[:, n:] @ s_hard
     rr = np.arange(row0)
     use = np.where(data | ((rr >= prior_rows[0]) & (rr < prior_rows[1])), W, 0.0)
     AwW = Aw.T.multiply(use[None, :]).tocsr()
     Nw = (AwW @ Aw).tocsc() + sparse.identity(n, format="csc") * (1e-9 * scale)
-    w2 = factorize_spd(Nw).solve(AwW @ b2)
+    fact = factorize_spd(Nw)
+
+    def hard_surface(signs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        b2 = bvec - A[:, n:] @ signs
+        return fact.solve(AwW @ b2), b2
+
+    w2, b2 = hard_surface(s_hard)
+    evidence = float("nan")
+    if sign_test and pz.size:
+        prior = slice(*prior_rows)
+        w_flip, _ = hard_surface(-s_hard)
+        chi2 = [float(np.sum(pw * ((Aw[prior] @ ww) - pz) ** 2)) for ww in (w2, w_flip)]
+        evidence = chi2[1] - chi2[0]
+    if not integrability:
+        return SignedDepth(logz, sign, misfit, sign_evidence=evidence)
     r = (Aw @ w2 - b2)[data]
     wd = W[data]
     integ = float(np.sum(wd * r ** 2) / max(np.sum(wd), 1e-30) * scale) if wd.size else float("nan")
     hard = nan.copy()
     hard[m] = w2
-    return SignedDepth(logz, sign, misfit, integ, hard)
+    return SignedDepth(logz, sign, misfit, integ, hard, evidence)

@@ -17,6 +17,16 @@ def format_metrics(m: dict) -> str:
     lines = [f"depth: normalized error {100 * as_float(d['normalized_error']):.3f} %  AbsRel {as_float(d['abs_rel']):.5f}  "
              f"RMSE {as_float(d['rmse_mm']):.2f} mm  completeness {100 * as_float(d['completeness']):.1f} % "
              f"({d['n_valid']}/{d['n_scored']} px)"]
+    if "shape" in m:
+        sh = m["shape"]
+        claimed = as_float(sh["azimuth_claimed"])
+        lines.append(f"shape: relief error {as_float(sh['relief_error_mm']):.2f} mm "
+                     f"({100 * as_float(sh['relief_error_rel']):.1f} % of the {as_float(sh['depth_range_mm']):.1f} mm "
+                     f"depth range; level offsets removed)  normal error median "
+                     f"{as_float(sh['normal_error_median_deg']):.2f} deg, <11.25deg "
+                     f"{100 * as_float(sh['normal_within_11.25_deg']):.1f} %  azimuth "
+                     + (f"claimed resolved on {100 * claimed:.0f} %, right on {100 * as_float(sh['azimuth_accuracy_claimed']):.1f} % of those"
+                        if claimed > 0 else "not resolved (no claim)"))
     if "normals" in m:
         n = m["normals"]
         within = "  ".join(f"<{k[7:-4]}deg {100 * as_float(v):.1f} %" for k, v in n.items() if k.startswith("within_"))

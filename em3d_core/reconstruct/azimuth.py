@@ -22,7 +22,7 @@ are solved on parallel threads and the patches assembled into one azimuth map af
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
@@ -41,7 +41,7 @@ from em3d_core.runtime import map_parallel
 from em3d_core.segmentation import upsample_nearest
 from em3d_core.sfp import azimuth_candidates, zenith_from_dolp_diffuse
 
-__all__ = ["FACE_MIN_SHARE", "RELIEF_DECISIVE", "Azimuth", "AzimuthPatch", "DepthReference", "JointAzimuth",
+__all__ = ["CLAIM_MIN_EVIDENCE", "FACE_MIN_SHARE", "RELIEF_DECISIVE", "Azimuth", "AzimuthPatch", "DepthReference", "JointAzimuth",
            "depth_reference", "improved_azimuth", "joint_segment", "paper_azimuth", "relax_segment"]
 
 #: joint solve's reference field: the smallest face (share of the segment's solve cells) smoothed on
@@ -50,6 +50,9 @@ FACE_MIN_SHARE = 0.05
 #: a competing hypothesis (the specular family here, another azimuth sense in the relief test of
 #: stage 6) replaces the default only if its cost is below this fraction of the default's
 RELIEF_DECISIVE = 0.7
+#: a segment's azimuth counts as resolved (the method's claim, which the benchmark scores) only where the
+#: cue's depths prefer the joint solve's signs over the mirrored ones by this chi-square: 3 sigma
+CLAIM_MIN_EVIDENCE = 9.0
 
 
 @dataclass
@@ -70,6 +73,8 @@ class Azimuth:
     theta_depth, phi_depth : (h, w) zenith and azimuth of the completed depth's normals (the paper's
         reference; NaN where it has none).
     joint : {label: prior misfit} of the segments the joint solve took (improved).
+    sign_evidence : {label: the joint solve's preference of its azimuth signs over the mirrored ones}
+        (:attr:`~em3d_core.polarization_depth.SignedDepth.sign_evidence`; a chi-square difference).
     """
 
     phi: np.ndarray
@@ -77,6 +82,11 @@ class Azimuth:
     theta_depth: np.ndarray
     phi_depth: np.ndarray
     joint: dict[int, float]
+    sign_evidence: dict[int, float] = field(default_factory=dict)
+
+    def resolved(self, min_evidence: float = CLAIM_MIN_EVIDENCE) -> frozenset[int]:
+        """The segments whose azimuth the joint solve fixed with at least ``min_evidence``."""
+        return frozenset(k for k, e in self.sign_evidence.items() if k in self.joint and e >= min_evidence)
 
 
 def assemble(shape: tuple[int, int], patches) -> np.ndarray:
@@ -127,17 +137,18 @@ def improved_azimuth(aolp: np.ndarray, dolp: np.ndarray, labels: np.ndarray, com
     ref: DepthReference = done[1] if joint_jobs else done[0]
     solved = dict(zip(members, (done[:1] + done[2:]) if joint_jobs else []))
     families = dict(ref.families)
-    joint = {}
+    joint, evidence = {}, {}
     for k, r in solved.items():
         if r is not None:
             families[k] = (r.family, r.score)
             joint[k] = r.misfit
+            evidence[k] = r.sign_evidence
     rest = [k for k in members if k not in joint]
     relaxed = map_parallel(lambda k: relax_segment(k, ref, labels, aolp, dolp, families[k][0]), rest)
     phi = assemble(labels.shape, [solved[k].patch for k in joint] + relaxed)
     h, w = labels.shape
     return Azimuth(phi, families, upsample_nearest(ref.theta_c, ref.c, (h, w)),
-                   upsample_nearest(ref.phi_c, ref.c, (h, w)), joint)
+                   upsample_nearest(ref.phi_c, ref.c, (h, w)), joint, evidence)
 
 
 @dataclass
@@ -248,12 +259,14 @@ class CoarsePolarization:
 
 @dataclass
 class JointAzimuth:
-    """One segment's joint solve: the prior's misfit, the family and its score, the azimuth patch."""
+    """One segment's joint solve: the prior's misfit, the family and its score, the azimuth patch, and
+    the evidence for its signs over the mirrored ones."""
 
     misfit: float
     family: str
     score: float
     patch: AzimuthPatch
+    sign_evidence: float = float("nan")
 
 
 def joint_segment(k: int, labels: np.ndarray, aolp: np.ndarray, dolp: np.ndarray, coarse: CoarsePolarization,
@@ -311,7 +324,7 @@ def joint_segment(k: int, labels: np.ndarray, aolp: np.ndarray, dolp: np.ndarray
     if d != d_f:
         seg_s, dolp_s, aolp_s, noise, opts = grid(d)
     phi0_s = aolp_s + (np.pi / 2 if fam == "specular" else 0.0)
-    res = solve_signed_depth(seg_s, dolp_s, phi0_s, **opts, integrability=False)
+    res = solve_signed_depth(seg_s, dolp_s, phi0_s, **opts, integrability=False, sign_test=True)
     # reference: the signed polarization slopes, smoothed where the polarization is reliable (a
     # patch of noise -- around a frontal apex -- follows its reliable surroundings)
     good = seg_s & np.isfinite(res.sign)
@@ -351,7 +364,7 @@ def joint_segment(k: int, labels: np.ndarray, aolp: np.ndarray, dolp: np.ndarray
         c0 += s0
         np.copyto(cand0, cand1, where=c0 < 0)
         values[r0 - box[0].start:r1 - box[0].start] = cand0
-    return JointAzimuth(res.misfit, fam, score, AzimuthPatch(box, seg[box], values))
+    return JointAzimuth(res.misfit, fam, score, AzimuthPatch(box, seg[box], values), res.sign_evidence)
 def _wrap_shifted(a: np.ndarray) -> np.ndarray:
     """``np.mod(a, 2 pi) - pi`` for ``a`` in [0, 4 pi) (the same bits: the mod is ``a`` or the exact
     ``a - 2 pi``), without numpy's slow float mod."""

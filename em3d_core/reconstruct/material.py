@@ -14,9 +14,10 @@ __all__ = ["segment_results"]
 
 
 def segment_results(labels: np.ndarray, depth: np.ndarray, index: SurfaceIndex, windows: dict[int, int],
-                    cfg: Reconstruction) -> list[SegmentResult]:
+                    cfg: Reconstruction, azimuth_resolved: frozenset[int] = frozenset()) -> list[SegmentResult]:
     """One :class:`SegmentResult` per segment label 1..max (``windows``: the cue windows each was
-    completed from; ``depth``: the final depth, metres)."""
+    completed from; ``depth``: the final depth, metres; ``azimuth_resolved``: the labels whose azimuth
+    the method claims resolved)."""
     table = load_materials(tolerance=cfg.material.material_tolerance)
     out = []
     for k in range(1, int(labels.max()) + 1):
@@ -29,5 +30,6 @@ def segment_results(labels: np.ndarray, depth: np.ndarray, index: SurfaceIndex, 
             label=k, n_s=float(nk), material=identify_material(nk, table) if resolved else "unknown",
             pixels=int(seg.sum()), family=fam, family_score=float(score), raw_depth_windows=windows.get(k, 0),
             n_s_resolved=resolved, n_s_sigma=float(index.sigma.get(k, float("nan"))),
+            azimuth_resolved=k in azimuth_resolved,
             mean_depth_m=float(np.nanmean(zk)) if np.isfinite(zk).any() else float("nan")))
     return out

@@ -184,7 +184,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     clock.lap("integration")
 
     # 8 ------------------------------------------------------ material identification
-    segments = segment_results(seg.labels, depth, index, completion.windows, cfg)
+    segments = segment_results(seg.labels, depth, index, completion.windows, cfg, azimuth.resolved())
     clock.lap("material")
     timings = clock.close()
 

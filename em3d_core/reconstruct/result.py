@@ -19,7 +19,11 @@ STAGES = ("polarimetry", "depth_cue", "continuity", "completion", "disambiguatio
 
 @dataclass(frozen=True)
 class SegmentResult:
-    """One reconstructed object: its label in ``labels``, n_s, material guess and size."""
+    """One reconstructed object: its label in ``labels``, n_s, material guess and size.
+
+    ``azimuth_resolved``: the improved method's joint polarization / cue-depth solve fixed the segment's
+    azimuth signs (its claim, scored by ``shape.azimuth_accuracy_claimed``); the paper method's Eq. S21
+    choice carries no such test and claims nothing."""
 
     label: int
     n_s: float
@@ -31,6 +35,7 @@ class SegmentResult:
     mean_depth_m: float = float("nan")
     n_s_resolved: bool = True
     n_s_sigma: float = float("nan")      # improved: 1-sigma uncertainty of n_s from the relief fit
+    azimuth_resolved: bool = False       # the method claims the segment's azimuth ambiguity resolved
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

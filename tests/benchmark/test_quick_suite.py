@@ -11,6 +11,7 @@ import json
 import pytest
 from click.testing import CliRunner
 
+from benchmark.baselines import METHODS
 from benchmark.gates import load_gates
 from benchmark.suites import load_suite
 
@@ -37,8 +38,7 @@ def test_quick_suite_passes_its_gates(tmp_path, psf_stack):
     assert not summary["errors"], summary["errors"]
     assert res.exit_code == 0 and not failed, "failed gates:\n" + "\n".join(failed) + "\n" + res.output
     assert len(summary["gates"]) == len(gates)
-    methods = {"dh_raw", "dh_completed", "sfp_only", "em3d_paper", "em3d_improved"}
     for run in summary["runs"]:
-        assert set(run["methods"]) == methods
+        assert set(run["methods"]) == set(METHODS)
     report = (out / "report.md").read_text()
     assert "The paper's numbers beside ours" in report and "fig3c_glass_beaker" in report

@@ -111,7 +111,7 @@ def test_proposed_gates_pass_their_measurement_and_catch_a_regression(tmp_path):
     f.write_text(propose_gates(s))
     gates = load_gates("t", path=f)
     assert {g.metric for g in gates} >= {"depth.normalized_error", "objects.box.n_s_error"}
-    values = gate_values(s["runs"], s["groups"])
+    values = gate_values(s["runs"], s["groups"], s["statistics"])
     assert all(v.passed for v in evaluate(gates, values))
     values["runs/a"]["em3d_improved"]["depth.normalized_error"] *= 2
     assert not all(v.passed for v in evaluate(gates, values))

@@ -11,7 +11,7 @@ from em3d_core.cli import main
 from em3d_core.errors import InputError
 from em3d_core.io import write_exr, write_json
 from em3d_core.metrics import (Recon, Truth, azimuth_accuracy, depth_metrics, flat_metrics, normal_metrics,
-                               resample_area, resample_truth, score, score_arrays)
+                               relief_metrics, resample_area, resample_truth, score, score_arrays)
 
 
 def _tilted_normals(shape, tilt_rad, azimuth_rad):
@@ -319,3 +319,90 @@ def test_score_reports_the_index_the_simulated_dolp_holds(tmp_path):
     o = score(rec, sim)["objects"][0]
     assert o["n_s_dolp"] == pytest.approx(1.62, abs=1e-3)
     assert o["n_s_error"] == pytest.approx(0.10, abs=1e-6) and o["n_s_error_dolp"] == pytest.approx(0.02, abs=1e-3)
+
+
+# ------------------------------------------------------------------------------------------ shape
+def _sphere_cap_truth(shape=(48, 64), z0=0.6, r=0.02, px_m=1e-3):
+    """A sphere of radius r (m) seen from the front, its centre 0.6 m + r away: Z and normals by hand."""
+    v, u = np.mgrid[: shape[0], : shape[1]].astype(float)
+    x, y = (u - shape[1] / 2) * px_m * 0.5, (v - shape[0] / 2) * px_m * 0.5
+    rho2 = x * x + y * y
+    inside = rho2 < (0.9 * r) ** 2
+    z = np.where(inside, z0 + r - np.sqrt(np.clip(r * r - rho2, 0, None)), np.nan)
+    nz = -np.sqrt(np.clip(r * r - rho2, 0, None)) / r
+    n = np.stack([x / r, y / r, nz], axis=-1)
+    n[~inside] = np.nan
+    ids = np.where(inside, 0, -1)
+    objects = [{"id": 0, "name": "sphere", "material": "inline", "ior": 1.5, "score": True}]
+    return Truth(z=z, normals=n, object_id=ids, mask=inside, objects=objects)
+
+
+def test_a_flat_plane_at_the_true_mean_scores_the_truths_own_relief():
+    """The relief error of a flat answer at the right level is the standard deviation of the true depth
+    (what the headline Delta z / z cannot see), and a shifted copy of the truth has no relief error."""
+    t = _sphere_cap_truth()
+    level = float(np.mean(t.z[t.mask]))
+    flat = score_arrays(Recon(z=np.full(t.z.shape, level), normals=None), t)
+    own = float(np.std(t.z[t.mask])) * 1e3
+    assert flat["shape"]["relief_error_mm"] == pytest.approx(own, rel=1e-9) and own > 1.0
+    lo, hi = np.percentile(t.z[t.mask], [1, 99])
+    assert flat["shape"]["relief_error_rel"] == pytest.approx(own / ((hi - lo) * 1e3), rel=1e-9)
+    shifted = score_arrays(Recon(z=t.z + 0.005, normals=t.normals), t)
+    assert shifted["shape"]["relief_error_mm"] == pytest.approx(0.0, abs=1e-9)
+    assert shifted["depth"]["normalized_error"] == pytest.approx(0.005 / np.mean(t.z[t.mask]), rel=1e-9)
+    assert shifted["shape"]["normal_error_median_deg"] == pytest.approx(0.0, abs=1e-4)
+    assert shifted["shape"]["normal_within_11.25_deg"] == 1.0
+
+
+def test_relief_removes_each_objects_own_offset():
+    t = _two_object_truth()
+    z = t.z + np.where(t.object_id == 1, 0.01, -0.004)      # two levels, no shape error
+    rel = relief_metrics(z, t.z, t.object_id, t.mask)
+    assert rel["relief_error_mm"] == pytest.approx(0.0, abs=1e-9)
+    ramp = t.z + 1e-3 * (np.arange(40)[None, :] % 20 - 9.5)     # a ramp of +-9.5 mm on each object
+    rel = relief_metrics(ramp, t.z, t.object_id, t.mask)
+    assert rel["objects"][0]["relief_error_mm"] == pytest.approx(np.std(np.arange(20) - 9.5), rel=1e-9)
+    assert rel["objects"][0]["relief_error_rel"] == float("inf")        # a fronto-parallel truth has no range
+    assert np.isnan(relief_metrics(np.full(t.z.shape, np.nan), t.z, t.object_id, t.mask)["relief_error_mm"])
+
+
+def test_the_azimuth_claim_is_scored_on_the_claimed_segments_only():
+    """Pixels of a segment flagged azimuth_resolved count in azimuth_claimed / azimuth_accuracy_claimed;
+    the other object's flipped azimuths lower only the overall accuracy."""
+    t = _two_object_truth()
+    n = t.normals.copy()
+    flip = t.object_id == 1
+    n[flip, 0] *= -1
+    n[flip, 1] *= -1
+    labels = np.where(t.object_id >= 0, 1 + t.object_id, 0)
+    segs = [{"label": 1, "n_s": 1.5, "pixels": 360, "azimuth_resolved": True},
+            {"label": 2, "n_s": 1.5, "pixels": 360, "azimuth_resolved": False}]
+    m = score_arrays(Recon(z=t.z, normals=n, segments=segs, labels=labels), t)
+    assert m["shape"]["azimuth_accuracy"] == pytest.approx(0.5)
+    assert m["shape"]["azimuth_claimed"] == pytest.approx(0.5)
+    assert m["shape"]["azimuth_accuracy_claimed"] == 1.0
+    o = {r["name"]: r for r in m["objects"]}
+    assert o["plastic_box"]["azimuth_claimed"] == 0.0 and np.isnan(o["plastic_box"]["azimuth_accuracy_claimed"])
+    unclaimed = score_arrays(Recon(z=t.z, normals=n), t)
+    assert unclaimed["shape"]["azimuth_claimed"] == 0.0 and np.isnan(unclaimed["shape"]["azimuth_accuracy_claimed"])
+    flat = flat_metrics(m)
+    assert flat["shape.azimuth_claimed"] == pytest.approx(0.5) and "objects.iron_box.relief_error_mm" in flat
+
+
+def test_em3d_score_reports_the_flat_planes_relief(tmp_path):
+    """em3d score on a flat plane at the true mean depth: relief error = the truth's own relief RMS."""
+    t = _sphere_cap_truth()
+    sim, rec = tmp_path / "sim", tmp_path / "rec"
+    write_exr(sim / "truth.exr", {"Z": np.nan_to_num(t.z, nan=0.0), "N.X": np.nan_to_num(t.normals[..., 0]),
+                                  "N.Y": np.nan_to_num(t.normals[..., 1]), "N.Z": np.nan_to_num(t.normals[..., 2]),
+                                  "material": t.object_id.astype(float), "mask": t.mask.astype(float)})
+    write_json(sim / "meta.json", {"objects": t.objects})
+    z32 = np.asarray(t.z, np.float32).astype(float)          # what the file holds
+    level = float(np.mean(z32[t.mask]))
+    write_exr(rec / "depth.exr", {"Z": np.full(t.z.shape, level)})
+    res = CliRunner().invoke(main, ["score", str(rec), "--truth", str(sim)])
+    assert res.exit_code == 0, res.output
+    m = json.loads((rec / "metrics.json").read_text())
+    own = float(np.std(z32[t.mask])) * 1e3
+    assert m["shape"]["relief_error_mm"] == pytest.approx(own, rel=1e-4)
+    assert f"relief error {own:.2f} mm" in res.output

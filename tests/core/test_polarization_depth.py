@@ -155,3 +155,29 @@ def test_coherent_regions_cut_a_ridge_between_different_polarization_axes():
     faces = coherent_regions(gx, gy, mask, min_cells=50)
     assert np.all(faces[:, :c - 2] == faces[0, 0]) and np.all(faces[:, c + 2:] == faces[0, -1])
     assert faces[0, 0] != faces[0, -1] and faces[0, 0] > 0 and faces[0, -1] > 0
+
+
+@pytest.mark.parametrize("noise", [0.002, 0.2])
+def test_the_sign_evidence_is_the_cues_preference_of_the_solved_signs(rng, noise):
+    """A tilted plane's two mirror-image sign fields are two planes tilted opposite ways: the cue's
+    depths tell them apart by a chi-square that grows with the plane's relief over the cue's noise.
+    With a precise cue the evidence is decisive (and for the right signs); with a cue whose noise
+    swamps the plane's +-2.4 % relief it is not."""
+    x, y, d, f = _grid()
+    nrm = np.array([np.sin(0.5), 0.0, -np.cos(0.5)])
+    z = -np.cos(0.5) * 1.0 / (nrm[0] * x + nrm[2])
+    dolp, aolp, theta, phi = _polarization(np.broadcast_to(nrm, d.shape), d, 1.5)
+    rc, lz, wt = _prior(z, rng, noise=noise)
+    res = solve_signed_depth(np.ones(z.shape, bool), dolp, aolp, x, y, f, n_s=1.5, prior_rc=rc,
+                             prior_log_depth=lz, prior_weight=wt, integrability=False, sign_test=True)
+    # the expected chi-square of the mirror plane: its log depth departs from the truth by ~2 x the slope
+    mirror = np.sum(wt * (2 * (lz - lz.mean())) ** 2)
+    if noise < 0.01:
+        chosen = np.where(res.sign > 0, aolp, aolp + np.pi)
+        assert np.mean(np.cos(chosen - phi) > 0) > 0.99
+        assert res.sign_evidence > 100 and res.sign_evidence == pytest.approx(mirror, rel=0.5)
+    else:
+        assert abs(res.sign_evidence) < 9            # below the 3-sigma claim of CLAIM_MIN_EVIDENCE
+    plain = solve_signed_depth(np.ones(z.shape, bool), dolp, aolp, x, y, f, n_s=1.5, prior_rc=rc,
+                               prior_log_depth=lz, prior_weight=wt, integrability=False)
+    assert np.isnan(plain.sign_evidence) and np.array_equal(plain.sign, res.sign)

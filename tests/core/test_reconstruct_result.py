@@ -84,7 +84,8 @@ def test_summary_counts_finite_depths_and_carries_segments_of_a_built_result():
     assert [d["label"] for d in s["segments"]] == [1, 2]
     assert s["segments"][0] == {"label": 1, "n_s": 1.52, "material": "cardboard", "pixels": 150,
                                 "family": "diffuse", "family_score": 0.0, "raw_depth_windows": 4,
-                                "mean_depth_m": 0.9, "n_s_resolved": True, "n_s_sigma": s["segments"][0]["n_s_sigma"]}
+                                "mean_depth_m": 0.9, "n_s_resolved": True, "n_s_sigma": s["segments"][0]["n_s_sigma"],
+                                "azimuth_resolved": False}
     assert math.isnan(s["segments"][0]["n_s_sigma"]) and math.isnan(s["segments"][1]["n_s"])
     for d, seg in zip(s["segments"], segs):                          # to_dict: the dataclass's fields
         assert _same(SegmentResult(**d).to_dict(), seg.to_dict())
