@@ -88,7 +88,7 @@ SUITE_PERCENTILES = {"median": 50.0, "p90": 90.0}
 
 
 def suite_statistics(flat_per_run: list[dict[str, dict[str, float]]],
-                     metrics: tuple[str, ...] = HEADLINE_METRICS + ("shape.relief_error_rel",)) -> dict[str, dict[str, float]]:
+                     metrics: tuple[str, ...] = HEADLINE_METRICS) -> dict[str, dict[str, float]]:
     """Median and 90th percentile of each metric over a suite's runs, per method.
 
     Parameters

@@ -93,6 +93,10 @@ def test_run_suite_writes_summary_report_figures_and_gates(tmp_path):
     assert saved["runs"][1]["methods"]["em3d_improved"]["flat"]["depth.normalized_error"] == pytest.approx(0.003)
     report = (out / "report.md").read_text()
     assert "plane-d-1" in report and "gates: 2 of 3 passed" in report and "## Failed gates" in report
+    # the suite statistics: observed values (the lower of two runs is their median)
+    assert s["statistics"]["em3d_improved"]["median.depth.normalized_error"] == pytest.approx(0.001)
+    assert s["statistics"]["em3d_improved"]["p90.depth.normalized_error"] == pytest.approx(0.003)
+    assert "## Over the suite" in report
     for fig in ("depth.png", "methods.png", "ns.png"):
         assert (out / "scenes" / "plane-d-0" / fig).stat().st_size > 1000
     assert (out / "sweep_distance_plane-d.png").is_file()
@@ -115,3 +119,17 @@ def test_proposed_gates_pass_their_measurement_and_catch_a_regression(tmp_path):
     assert all(v.passed for v in evaluate(gates, values))
     values["runs/a"]["em3d_improved"]["depth.normalized_error"] *= 2
     assert not all(v.passed for v in evaluate(gates, values))
+
+
+def test_the_run_table_names_the_methods_that_recovered_no_shape():
+    from benchmark.report import run_table
+
+    def row(beats):
+        return {"flat": {"depth.normalized_error": 0.001, "shape.relief_error_mm": 1.0, "shape.beats_flat": beats},
+                "metrics": {"objects": []}, "seconds": 0.1}
+    run = {"methods": {"flat_true_level": row(0.0), "sfp_only": row(0.0), "em3d_improved": row(1.0)}}
+    lines = run_table(run)
+    assert lines[-1].startswith("No shape recovered") and "SfP only" in lines[-1]
+    assert "EM3D (improved)" not in lines[-1] and "oracle" not in lines[-1]
+    run["methods"]["sfp_only"] = row(1.0)
+    assert not any(line.startswith("No shape") for line in run_table(run))
