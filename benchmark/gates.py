@@ -206,11 +206,18 @@ def propose_gates(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+#: the suite rule's tolerance: a statistic within this share of its old value counts as unchanged, not
+#: worse (the 90th percentile of a 10-40 run suite is one run's value, which another noise draw of the
+#: same scene moves by far more; `em3d bench --suite seeds`)
+SUITE_RULE_TOLERANCE = 0.01
+
+
 def suite_rule(old: dict[str, dict[str, float]], new: dict[str, dict[str, float]], *,
-               methods: tuple[str, ...] = GATED_SUITE_METHODS) -> tuple[bool, list[str]]:
+               methods: tuple[str, ...] = GATED_SUITE_METHODS,
+               tolerance: float = SUITE_RULE_TOLERANCE) -> tuple[bool, list[str]]:
     """The rule under which a change may move individual gates: over the suite, the median and the 90th
     percentile of every headline metric (:data:`benchmark.groups.HEADLINE_METRICS`) are no worse for
-    each of ``methods``, and at least one is better.
+    each of ``methods`` (within ``tolerance`` of the old value), and at least one is better by more.
 
     Parameters
     ----------
@@ -228,10 +235,11 @@ def suite_rule(old: dict[str, dict[str, float]], new: dict[str, dict[str, float]
             for q in SUITE_PERCENTILES:
                 key = f"{q}.{metric}"
                 a, b = as_float(old.get(m, {}).get(key)), as_float(new.get(m, {}).get(key))
-                verdict = "better" if b < a else ("same" if b == a else "WORSE")
-                if not (b <= a):        # (NaN: not comparable, counts as worse)
+                slack = tolerance * abs(a) if math.isfinite(a) else 0.0
+                verdict = "better" if b < a - slack else ("same" if b <= a + slack else "WORSE")
+                if not (b <= a + slack):        # (NaN: not comparable, counts as worse)
                     worse = True
-                better |= b < a
+                better |= b < a - slack
                 lines.append(f"{m} {key}: {a:.4g} -> {b:.4g} ({verdict})")
     return (better and not worse), lines
 

@@ -49,8 +49,13 @@ def test_the_suite_rule_needs_every_headline_statistic_no_worse():
     allowed, lines = suite_rule(base, better)
     assert allowed and len(lines) == 2 * 2 * len(HEADLINE_METRICS)
     mixed = {m: dict(v) for m, v in better.items()}
-    mixed["em3d_paper"]["p90.shape.relief_error_mm"] = 1.01      # one statistic worse: not allowed
+    mixed["em3d_paper"]["p90.shape.relief_error_mm"] = 1.02      # one statistic worse: not allowed
     assert suite_rule(base, mixed)[0] is False
+    mixed["em3d_paper"]["p90.shape.relief_error_mm"] = 1.005     # within the 1 % tolerance: unchanged
+    assert suite_rule(base, mixed)[0] is True
+    tiny = {m: dict(v) for m, v in base.items()}
+    tiny["em3d_improved"]["median.depth.normalized_error"] = 0.995   # better only within the tolerance
+    assert suite_rule(base, tiny)[0] is False
     missing = {m: dict(v) for m, v in better.items()}
     missing["em3d_improved"]["p90.shape.normal_error_median_deg"] = float("nan")
     assert suite_rule(base, missing)[0] is False
