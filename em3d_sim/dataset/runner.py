@@ -26,7 +26,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
-import logging
 import os
 import shutil
 import subprocess
@@ -45,6 +44,7 @@ import numpy as np
 from em3d_core.errors import InputError
 from em3d_core.io import prepare_out_dir, read_json, write_json
 
+from em3d_sim.cluster import check_cluster_options, dask_client, worker_count
 from em3d_sim.dataset.config import DatasetConfig, config_to_dict
 from em3d_sim.dataset.manifest import Manifest, folder_checksums, fsync_path, fsync_tree
 from em3d_sim.dataset.randomize import randomize_sample, resolve_library, sample_id, write_mesh
@@ -56,6 +56,7 @@ LOCK_FILE = ".lock"
 REQUIRED_FILES = ("raw.png", "camera.toml", "truth.exr", "meta.json")
 PLUGIN_NAME = "em3d-simulator"
 FORMAT = "em3d-dataset/1"
+COMMAND = "em3d dataset generate"
 
 
 class SampleFunction(Protocol):
@@ -296,10 +297,7 @@ def generate(cfg: DatasetConfig, out: str | Path, *, workers: int | None = None,
     InputError : ``out`` holds another dataset (without ``force``), or ``workers`` < 1.
     """
     t_start = time.perf_counter()
-    if workers is not None and workers < 1:
-        raise InputError(f"must be >= 1, got {workers}", field="--workers")
-    if workers is not None and scheduler is not None:
-        raise InputError("give either --workers or --scheduler, not both", field="--scheduler")
+    check_cluster_options(workers, scheduler, command=COMMAND)
     library = resolve_library(cfg)
     root = prepare_out_dir(Path(out).resolve(), [], force=True)     # a file there, or no way to make it: refused
     with _exclusive(root):
@@ -342,62 +340,45 @@ def _run(cfg: DatasetConfig, root: Path, manifest: Manifest, todo: list[int], li
          options: dict[str, Any], *, sample_fn: SampleFunction | None, workers: int | None,
          scheduler: str | None, drjit_threads: int, progress: bool,
          connect_timeout_s: float) -> tuple[int, list[str], int]:
-    try:
-        from distributed import Client, LocalCluster, as_completed
-    except ImportError:
-        raise InputError("'em3d dataset generate' needs Dask; install it with: pip install 'em3d[dist]'") from None
     from em3d_core.progress import progress_bar
 
-    cluster = None
-    if scheduler is None:
-        n_workers = workers or os.cpu_count() or 1
-        cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR, death_timeout=30)
-        client = Client(cluster)
-    else:
-        try:
-            client = Client(scheduler, timeout=connect_timeout_s)
-        except (OSError, TimeoutError) as exc:
-            raise InputError(f"cannot reach the Dask scheduler ({exc})", field="--scheduler") from None
     done, failed, futures = 0, [], []
-    try:
-        n_workers = len(client.scheduler_info().get("workers", {}))
-        plugin = _worker_plugin_class()(cfg.camera.preset, drjit_threads, sample_fn is None)
-        client.register_plugin(plugin, name=PLUGIN_NAME)
-        root_s = str(root)
-        futures = [client.submit(run_sample, cfg, k, library, root_s, sample_fn, options,
-                                 key=f"em3d-sample-{options['config_sha256'][:12]}-{k}", pure=False)
-                   for k in todo]
-        bar = progress_bar(total=len(todo), desc="dataset", unit="sample", progress=progress, dynamic_ncols=True)
+    with dask_client(workers=workers, scheduler=scheduler, command=COMMAND,
+                     connect_timeout_s=connect_timeout_s) as client:
+        from distributed import as_completed
+
         try:
-            for fut in as_completed(futures):
-                try:
-                    rec = fut.result()
-                except Exception as exc:   # the task's worker died too often (KilledWorker) or similar
-                    kk = int(str(fut.key).rsplit("-", 1)[1])
-                    rec = {"id": sample_id(kk), "index": kk, "status": "failed", "seed": None,
-                           "error": f"{type(exc).__name__}: {exc}", "finished_utc": _now()}
-                manifest.append(rec)
-                if rec["status"] == "done":
-                    done += 1
-                else:
-                    failed.append(rec["id"])
-                bar.set_postfix(done=done, failed=len(failed), remaining=len(todo) - done - len(failed),
-                                refresh=False)
-                bar.update(1)
-                fut.release()
-        finally:
-            bar.close()
-    except BaseException:
-        with contextlib.suppress(Exception):
-            client.cancel(futures)
-        raise
-    finally:
-        with contextlib.suppress(Exception):
-            client.close()
-        if cluster is not None:
+            n_workers = worker_count(client)
+            plugin = _worker_plugin_class()(cfg.camera.preset, drjit_threads, sample_fn is None)
+            client.register_plugin(plugin, name=PLUGIN_NAME)
+            root_s = str(root)
+            futures = [client.submit(run_sample, cfg, k, library, root_s, sample_fn, options,
+                                     key=f"em3d-sample-{options['config_sha256'][:12]}-{k}", pure=False)
+                       for k in todo]
+            bar = progress_bar(total=len(todo), desc="dataset", unit="sample", progress=progress, dynamic_ncols=True)
+            try:
+                for fut in as_completed(futures):
+                    try:
+                        rec = fut.result()
+                    except Exception as exc:   # the task's worker died too often (KilledWorker) or similar
+                        kk = int(str(fut.key).rsplit("-", 1)[1])
+                        rec = {"id": sample_id(kk), "index": kk, "status": "failed", "seed": None,
+                               "error": f"{type(exc).__name__}: {exc}", "finished_utc": _now()}
+                    manifest.append(rec)
+                    if rec["status"] == "done":
+                        done += 1
+                    else:
+                        failed.append(rec["id"])
+                    bar.set_postfix(done=done, failed=len(failed), remaining=len(todo) - done - len(failed),
+                                    refresh=False)
+                    bar.update(1)
+                    fut.release()
+            finally:
+                bar.close()
+        except BaseException:
             with contextlib.suppress(Exception):
-                cluster.close()
+                client.cancel(futures)
+            raise
     return done, failed, n_workers
 
 
