@@ -1,6 +1,7 @@
 """``em3d bench``: simulate, reconstruct and score a suite; report; exit 1 on a failed gate."""
 from __future__ import annotations
 
+import contextlib
 import sys
 from pathlib import Path
 
@@ -19,20 +20,30 @@ from benchmark.suites import load_suite, suite_names
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None,
               help="Output folder: summary.json, report.md, scenes/<run>/*.png.")
 @click.option("--list", "list_only", is_flag=True, help="List the suite's runs and exit.")
-@click.option("--jobs", type=click.IntRange(1, 64), default=1, show_default=True, help="Runs in parallel (processes).")
+@click.option("--jobs", type=click.IntRange(1, 64), default=None,
+              help="Runs in parallel on this machine (processes; default 1).")
+@click.option("--workers", type=int, default=None,
+              help="Run on a local Dask cluster of N worker processes instead (the engine of `em3d dataset`), "
+                   "one run each at a time, the cores shared among them.")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+              help="Run on an existing Dask cluster instead: its workers must run this em3d and see --out and "
+                   "--cache-dir at the same paths; their EM3D_THREADS bounds each reconstruction.")
 @click.option("--force", is_flag=True, help="Overwrite an existing summary.json / report.md in --out.")
 @click.option("--cache-dir", type=click.Path(path_type=Path), default=None,
               help="Simulation cache (default $EM3D_CACHE_DIR/bench or ~/.cache/em3d/bench).")
 @click.option("--no-figures", is_flag=True, help="Skip the figures (faster).")
 @click.option("--gates", "gates_file", type=click.Path(path_type=Path), default=None,
               help="Gate thresholds file (default benchmark/gates.toml); it must gate runs of the suite.")
-def bench(suite_name: str, out: Path | None, list_only: bool, jobs: int, force: bool, cache_dir: Path | None,
-          no_figures: bool, gates_file: Path | None) -> None:
+def bench(suite_name: str, out: Path | None, list_only: bool, jobs: int | None, workers: int | None,
+          scheduler: str | None, force: bool, cache_dir: Path | None, no_figures: bool,
+          gates_file: Path | None) -> None:
     """Simulate, reconstruct and score every scene of a suite with every method (DH-PSF only raw and
     completed, SfP only, EM3D paper, EM3D improved); write summary.json, report.md and figures.
 
     Simulations are cached by the content of scene, camera and simulator version, so a second run only
-    reconstructs. Exits 1 when a gate of benchmark/gates.toml fails, naming it. A --gates file that
+    reconstructs; a rerun after an interruption simulates only what is missing (the cache is the
+    record; an entry appears whole or not at all). With --workers or --scheduler each run is one task
+    on a Dask cluster, with the same results. Exits 1 when a gate of benchmark/gates.toml fails, naming it. A --gates file that
     gates none of the suite's runs (missing, empty, another suite's) is refused before anything runs;
     with the default file, a suite without gates there (seeds, frames) runs ungated and says so.
     """
@@ -48,15 +59,22 @@ def bench(suite_name: str, out: Path | None, list_only: bool, jobs: int, force: 
         return
     if out is None:
         raise click.UsageError("--out DIR is required (or --list)")
-    from benchmark.runner import OUTPUTS, BenchOptions, run_suite
+    from benchmark.runner import OUTPUTS, BenchOptions, check_engine, dask_engine, run_suite
 
+    if jobs is not None and (workers is not None or scheduler is not None):
+        raise click.UsageError("give either --jobs (processes here) or --workers/--scheduler (Dask), not both")
+    opts = BenchOptions(out_dir=out, cache_dir=cache_dir or default_cache_dir(), jobs=jobs or 1,
+                        figures=not no_figures, gates_file=gates_file or GATES_FILE, workers=workers,
+                        scheduler=scheduler)
+    check_engine(opts)
     gates = suite_gates(suite, gates_file or GATES_FILE)
     if gates_file is not None:
         check_gates(suite, gates, gates_file)
-    prepare_out_dir(out, list(OUTPUTS), force=force)
-    opts = BenchOptions(out_dir=out, cache_dir=cache_dir or default_cache_dir(), jobs=jobs,
-                        figures=not no_figures, gates_file=gates_file or GATES_FILE)
-    summary = run_suite(suite, opts, progress=True)
+    with contextlib.ExitStack() as stack:
+        # the cluster first: a scheduler that does not answer is refused before --out is made
+        client = stack.enter_context(dask_engine(opts)) if opts.on_dask else None
+        prepare_out_dir(out, list(OUTPUTS), force=force)
+        summary = run_suite(suite, opts, progress=True, client=client)
     for r in summary["runs"]:
         if r.get("error"):
             click.echo(f"run {r['name']} failed: {r['error']}", err=True)

@@ -8,18 +8,22 @@ of ``em3d score``). Figures per run, group metrics, gates, ``summary.json`` and 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
+import dataclasses
 import multiprocessing
 import os
 import platform
 import sys
 import time
+import uuid
 from dataclasses import dataclass, field
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from em3d_core.errors import InputError
 from em3d_core.io import read_json, read_toml, write_json
 from em3d_core.metrics import as_float, flat_metrics, load_truth, score_arrays
 
@@ -29,6 +33,7 @@ from benchmark.gates import GATES_FILE, evaluate, suite_gates
 from benchmark.suites import Run, Suite, apply_changes
 
 OUTPUTS = ("summary.json", "report.md")
+COMMAND = "em3d bench"
 
 
 @dataclass(frozen=True)
@@ -39,10 +44,14 @@ class BenchOptions:
     ----------
     out_dir : where summary.json, report.md and scenes/<run>/ figures go.
     cache_dir : simulation cache (default ``$EM3D_CACHE_DIR/bench`` or ``~/.cache/em3d/bench``).
-    jobs : runs in parallel (processes).
+    jobs : runs in parallel on this machine (processes).
     figures : write the per-run and per-sweep figures.
     gates_file : the thresholds file (it must exist; a suite it holds no gate of is not gated).
     methods : the methods to run (default: all of :data:`benchmark.baselines.METHODS`).
+    workers : run on a local Dask cluster of this many worker processes instead (the engine of
+        ``em3d dataset``, :mod:`em3d_sim.cluster`); exclusive with ``jobs`` > 1 and ``scheduler``.
+    scheduler : run on the Dask cluster at this address (``tcp://HOST:PORT``) instead; its workers must
+        see ``out_dir`` and ``cache_dir`` at the same paths.
     """
 
     out_dir: Path
@@ -51,11 +60,24 @@ class BenchOptions:
     figures: bool = True
     gates_file: Path = GATES_FILE
     methods: tuple[str, ...] | None = None
+    workers: int | None = None
+    scheduler: str | None = None
+
+    @property
+    def on_dask(self) -> bool:
+        """Whether the runs go to a Dask cluster (``workers`` or ``scheduler``)."""
+        return self.workers is not None or self.scheduler is not None
 
 
 def _share_threads(threads: int) -> None:
-    """Job-process initializer: bound the reconstruction's threads (``EM3D_THREADS``) unless set."""
+    """Job-process (and local Dask worker) initializer: bound the reconstruction's threads
+    (``EM3D_THREADS``) unless set."""
     os.environ.setdefault("EM3D_THREADS", str(threads))
+
+
+def _threads_per_job(jobs: int) -> int:
+    """The cores shared among ``jobs`` processes running side by side: each reconstruction's threads."""
+    return max(1, (os.cpu_count() or 1) // jobs)
 
 
 def resolve_scene(run: Run):
@@ -143,10 +165,15 @@ def _run_one_safe(run: Run, opts: BenchOptions) -> dict[str, Any]:
     try:
         return run_one(run, opts)
     except Exception as exc:  # one broken run must not hide the others; it fails its gates
-        import traceback
-        return {"name": run.name, "scene": run.scene, "variable": run.variable, "x": run.x,
-                "changes": run.changes, "methods": {}, "error": f"{type(exc).__name__}: {exc}",
-                "traceback": traceback.format_exc()}
+        return _error_row(run, exc)
+
+
+def _error_row(run: Run, exc: BaseException) -> dict[str, Any]:
+    """The summary row of a run that failed with ``exc`` (call it while ``exc`` is handled)."""
+    import traceback
+    return {"name": run.name, "scene": run.scene, "variable": run.variable, "x": run.x,
+            "changes": run.changes, "methods": {}, "error": f"{type(exc).__name__}: {exc}",
+            "traceback": traceback.format_exc()}
 
 
 def group_summary(suite: Suite, rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -193,42 +220,35 @@ def versions() -> dict[str, str]:
 
 
 def run_suite(suite: Suite, opts: BenchOptions, *, progress: bool = True,
-              worker: Callable[[Run, BenchOptions], dict[str, Any]] = _run_one_safe) -> dict[str, Any]:
+              worker: Callable[[Run, BenchOptions], dict[str, Any]] = _run_one_safe,
+              client: Any = None) -> dict[str, Any]:
     """Run every run of ``suite``; write summary.json, report.md and figures under ``opts.out_dir``.
+
+    The runs go one after the other, to ``opts.jobs`` processes, or (``opts.workers`` /
+    ``opts.scheduler``) to a Dask cluster, one task each; the summary is the same (timings aside).
+    ``client``: a ``distributed.Client`` from :func:`dask_engine` to use (left open), instead of
+    opening one here.
 
     Returns
     -------
     summary : dict with ``runs`` (one row per run: every metric per method, times, DCD, figures),
         ``groups``, ``gates`` (each verdict), ``passed``, ``versions`` and timings.
     """
-    from em3d_core.progress import progress_bar
-
     from benchmark.figures import sweep_figure
     from benchmark.report import write_report
 
     t0 = time.perf_counter()
     gates = suite_gates(suite, opts.gates_file)      # a bad gates file fails before the runs, not after
-    opts.out_dir.mkdir(parents=True, exist_ok=True)
-    rows: dict[str, dict[str, Any]] = {}
-    bar = progress_bar(total=len(suite.runs), desc=f"bench {suite.name}", unit="run", progress=progress,
-                       file=sys.stderr)
-    if opts.jobs <= 1:
-        for run in suite.runs:
-            bar.set_postfix_str(run.name)
-            rows[run.name] = worker(run, opts)
-            bar.update()
-    else:
-        ctx = multiprocessing.get_context("spawn")
-        # the cores are shared among the job processes: each reconstruction gets its share of threads
-        threads = max(1, (os.cpu_count() or 1) // opts.jobs)
-        with cf.ProcessPoolExecutor(max_workers=opts.jobs, mp_context=ctx, initializer=_share_threads,
-                                    initargs=(threads,)) as pool:
-            futs = {pool.submit(worker, run, opts): run for run in suite.runs}
-            for fut in cf.as_completed(futs):
-                rows[futs[fut].name] = fut.result()
-                bar.set_postfix_str(futs[fut].name)
-                bar.update()
-    bar.close()
+    check_engine(opts)
+    with contextlib.ExitStack() as stack:
+        n_workers = None
+        if client is None and opts.on_dask:          # an unreachable scheduler: refused before anything is written
+            client = stack.enter_context(dask_engine(opts))
+        if client is not None:
+            from em3d_sim.cluster import worker_count
+            n_workers = worker_count(client)
+        opts.out_dir.mkdir(parents=True, exist_ok=True)
+        rows = _run_all(suite, opts, worker, progress=progress, client=client)
     ordered = [rows[r.name] for r in suite.runs]
     groups = group_summary(suite, ordered)
     verdicts = evaluate(gates, gate_values(ordered, groups))     # an included suite's gates hold here too
@@ -239,7 +259,7 @@ def run_suite(suite: Suite, opts: BenchOptions, *, progress: bool = True,
         "errors": [{"run": r["name"], "error": r["error"]} for r in errors],
         "versions": versions(), "simulated": sum(1 for r in ordered if r.get("cached") is False),
         "cached": sum(1 for r in ordered if r.get("cached") is True), "cache_dir": str(opts.cache_dir),
-        "jobs": opts.jobs,
+        "jobs": opts.jobs, "workers": n_workers, "scheduler": opts.scheduler,
     }
     sweeps: dict[str, list[dict[str, Any]]] = {}
     for r in ordered:
@@ -257,3 +277,106 @@ def run_suite(suite: Suite, opts: BenchOptions, *, progress: bool = True,
     write_report(opts.out_dir / "report.md", summary)
     return summary
 
+
+# ------------------------------------------------------------------------------ where the runs go
+def check_engine(opts: BenchOptions) -> None:
+    """Refuse ``jobs`` > 1 with a Dask cluster, and bad ``workers`` / ``scheduler`` (form only).
+
+    Raises
+    ------
+    InputError : naming the option at fault (``--jobs``, ``--workers``, ``--scheduler``).
+    """
+    from em3d_sim.cluster import check_cluster_options
+
+    if opts.jobs > 1 and opts.on_dask:
+        raise InputError("give either --jobs (processes on this machine) or --workers/--scheduler (Dask), not both",
+                         field="--jobs")
+    check_cluster_options(opts.workers, opts.scheduler, command=COMMAND)
+
+
+@contextlib.contextmanager
+def dask_engine(opts: BenchOptions) -> Iterator[Any]:
+    """A ``distributed.Client`` for the runs of ``opts`` (:func:`em3d_sim.cluster.dask_client`).
+
+    With ``opts.workers`` a LocalCluster of that many processes, one run at a time each, whose
+    reconstructions share the cores like ``--jobs`` processes do (``EM3D_THREADS`` = cores /
+    workers unless set); with ``opts.scheduler`` the cluster there, whose workers keep their own
+    ``EM3D_THREADS`` (unset: every core of their machine for each reconstruction).
+
+    Raises
+    ------
+    InputError : bad options (:func:`check_engine`), Dask missing, no scheduler answering.
+    """
+    from em3d_sim.cluster import dask_client
+
+    check_engine(opts)
+    local = opts.scheduler is None
+    with dask_client(workers=opts.workers, scheduler=opts.scheduler, command=COMMAND,
+                     initializer=_share_threads if local else None,
+                     initargs=(_threads_per_job(opts.workers),) if local else ()) as client:
+        yield client
+
+
+def _run_all(suite: Suite, opts: BenchOptions, worker: Callable[[Run, BenchOptions], dict[str, Any]], *,
+             progress: bool, client: Any) -> dict[str, dict[str, Any]]:
+    """Every run's row, by run name: here one by one, in ``opts.jobs`` processes, or on ``client``."""
+    from em3d_core.progress import progress_bar
+
+    rows: dict[str, dict[str, Any]] = {}
+    bar = progress_bar(total=len(suite.runs), desc=f"bench {suite.name}", unit="run", progress=progress,
+                       file=sys.stderr)
+    try:
+        if client is not None:
+            for run, row in _on_dask(client, suite.runs, opts, worker):
+                rows[run.name] = row
+                bar.set_postfix_str(run.name)
+                bar.update()
+        elif opts.jobs <= 1:
+            for run in suite.runs:
+                bar.set_postfix_str(run.name)
+                rows[run.name] = worker(run, opts)
+                bar.update()
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            # the cores are shared among the job processes: each reconstruction gets its share of threads
+            with cf.ProcessPoolExecutor(max_workers=opts.jobs, mp_context=ctx, initializer=_share_threads,
+                                        initargs=(_threads_per_job(opts.jobs),)) as pool:
+                futs = {pool.submit(worker, run, opts): run for run in suite.runs}
+                for fut in cf.as_completed(futs):
+                    rows[futs[fut].name] = fut.result()
+                    bar.set_postfix_str(futs[fut].name)
+                    bar.update()
+    finally:
+        bar.close()
+    return rows
+
+
+def _on_dask(client: Any, runs: tuple[Run, ...], opts: BenchOptions,
+             worker: Callable[[Run, BenchOptions], dict[str, Any]]) -> Iterator[tuple[Run, dict[str, Any]]]:
+    """``(run, row)`` of every run as its task ends on ``client``'s cluster (one task per run).
+
+    The folders go to the workers as absolute paths (the client's). A task whose worker died too
+    often (``distributed.scheduler.allowed-failures``) or that could not run gives an error row, as a
+    run that raised does; an interruption cancels the tasks still queued. What a killed task left in
+    the cache is a ``.KEY.partial`` folder, never an entry (:func:`simulate_cached`).
+    """
+    from distributed import as_completed
+
+    remote = dataclasses.replace(opts, out_dir=Path(opts.out_dir).resolve(), cache_dir=Path(opts.cache_dir).resolve(),
+                                 gates_file=Path(opts.gates_file).resolve())
+    tag = uuid.uuid4().hex[:8]
+    futs = {client.submit(worker, run, remote, key=f"em3d-bench-{tag}-{i}-{run.name}", pure=False): run
+            for i, run in enumerate(runs)}
+    try:
+        for fut in as_completed(futs):
+            run = futs[fut]
+            try:
+                row = fut.result()
+            except Exception as exc:   # KilledWorker, a task that could not be unpickled, ...
+                row = _error_row(run, exc)
+            fut.release()
+            yield run, row
+    except BaseException:
+        with contextlib.suppress(Exception):
+            client.cancel(list(futs))
+        raise

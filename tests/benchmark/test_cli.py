@@ -19,7 +19,7 @@ def test_list_prints_every_run_and_group():
 def test_failed_gate_exits_1_and_is_named(tmp_path, monkeypatch):
     import benchmark.runner as runner
 
-    def fake_run_suite(suite, opts, progress=True):
+    def fake_run_suite(suite, opts, progress=True, client=None):
         return {"runs": [{"name": "tilted_plane"}], "errors": [], "simulated": 1, "cached": 0, "seconds_total": 1.0,
                 "gates": [{"gate": "quick:runs/tilted_plane:em3d_improved:depth.normalized_error <= 0.002",
                            "passed": False, "value": 0.01},
@@ -106,7 +106,7 @@ def test_an_ungated_suite_says_so_and_a_gated_one_keeps_its_gates(tmp_path, monk
     assert suite_gates(load_suite("frames"), GATES_FILE) == []
     assert len(suite_gates(load_suite("quick"), GATES_FILE)) > 0
 
-    monkeypatch.setattr(runner, "run_suite", lambda suite, opts, progress=True: {
+    monkeypatch.setattr(runner, "run_suite", lambda suite, opts, progress=True, client=None: {
         "runs": [{"name": r.name} for r in suite.runs], "errors": [], "simulated": 0, "cached": 3,
         "seconds_total": 1.0, "gates": []})
     res = CliRunner().invoke(main, ["bench", "--suite", "frames", "--out", str(tmp_path / "f")])
