@@ -8,10 +8,14 @@ an interruption (an entry missing, its ``.KEY.partial`` debris left) simulates o
 """
 from __future__ import annotations
 
+import functools
 import importlib.util
 import json
+import os
 import re
 import shutil
+import signal
+import sys
 from pathlib import Path
 
 import pytest
@@ -21,6 +25,10 @@ from em3d_core.cli import main
 
 HAS_SIM = importlib.util.find_spec("mitsuba") is not None and importlib.util.find_spec("distributed") is not None
 needs_sim = pytest.mark.skipif(not HAS_SIM, reason="simulates on Dask: needs em3d[sim,dist]")
+if HAS_SIM:
+    import cloudpickle
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])   # workers need not import this test file
 
 SUITE = """
 [tiny]
@@ -123,11 +131,35 @@ def test_dask_summary_equals_the_local_one(local_and_dask):
         assert (Path(b["sim_dir"]) / "raw.png").read_bytes() == (Path(a["sim_dir"]) / "raw.png").read_bytes()
 
 
+def _killed_before_the_rename(run, opts, *, marker: str):
+    """``_run_one_safe``, except that the first simulation (no ``marker`` file yet) SIGKILLs its worker
+    once its files are written into ``.KEY.partial``, before the rename into the cache."""
+    import em3d_sim.simulate
+
+    from benchmark.runner import _run_one_safe
+
+    real = em3d_sim.simulate.simulate_scene
+
+    def dying(*args, **kwargs):
+        meta = real(*args, **kwargs)
+        if not os.path.exists(marker):
+            Path(marker).touch()
+            os.kill(os.getpid(), signal.SIGKILL)
+        return meta
+
+    em3d_sim.simulate.simulate_scene = dying
+    try:
+        return _run_one_safe(run, opts)
+    finally:
+        em3d_sim.simulate.simulate_scene = real
+
+
 @needs_sim
 def test_rerun_on_a_joined_cluster_simulates_only_what_an_interruption_left_missing(local_and_dask):
     """An interrupted simulation leaves ``.KEY.partial`` (here: with a meta.json and a truncated
-    raw.png in it), never ``KEY``: the rerun does not take it for cached, simulates that run alone,
-    and leaves the joined cluster running."""
+    raw.png in it), never ``KEY``: the rerun does not take it for cached and simulates that run
+    alone; its worker killed before the rename, Dask runs the task again on the restarted worker.
+    The joined cluster is left running."""
     from distributed import Client, LocalCluster
 
     from benchmark.runner import run_suite
@@ -140,13 +172,19 @@ def test_rerun_on_a_joined_cluster_simulates_only_what_an_interruption_left_miss
     shutil.copytree(entry, partial)
     (partial / "raw.png").write_bytes((entry / "raw.png").read_bytes()[:100])
     shutil.rmtree(entry)
+    marker = tmp / "killed"
+    worker = functools.partial(_killed_before_the_rename, marker=str(marker))
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        again = run_suite(suite, _opts(tmp, "dask", scheduler=cluster.scheduler_address, figures=False), progress=False)
+        again = run_suite(suite, _opts(tmp, "dask", scheduler=cluster.scheduler_address, figures=False),
+                          progress=False, worker=worker)
         with Client(cluster) as client:
             assert len(client.scheduler_info()["workers"]) == 1
+    assert marker.exists(), "the worker was not killed"
+    assert not again["errors"], again["errors"]
     assert (again["simulated"], again["cached"], again["workers"]) == (1, 1, 1)
     assert [r["cached"] for r in again["runs"]] == [True, False]
-    assert not partial.exists() and (entry / "raw.png").read_bytes() == (Path(local["runs"][1]["sim_dir"]) / "raw.png").read_bytes()
+    assert not partial.exists()
+    assert (entry / "raw.png").read_bytes() == (Path(local["runs"][1]["sim_dir"]) / "raw.png").read_bytes()
     assert _without_engine(json.loads(json.dumps(again["runs"][1]["methods"], default=str))) == \
         _without_engine(json.loads(json.dumps(local["runs"][1]["methods"], default=str)))
 
