@@ -43,9 +43,10 @@ def bench(suite_name: str, out: Path | None, list_only: bool, jobs: int | None, 
     Simulations are cached by the content of scene, camera and simulator version, so a second run only
     reconstructs; a rerun after an interruption simulates only what is missing (the cache is the
     record; an entry appears whole or not at all). With --workers or --scheduler each run is one task
-    on a Dask cluster, with the same results. Exits 1 when a gate of benchmark/gates.toml fails, naming it. A --gates file that
-    gates none of the suite's runs (missing, empty, another suite's) is refused before anything runs;
-    with the default file, a suite without gates there (seeds, frames) runs ungated and says so.
+    on a Dask cluster, with the same results. Exits 1 when a gate of benchmark/gates.toml fails,
+    naming it. A --gates file that gates none of the suite's runs (missing, empty, another suite's) is
+    refused before anything runs; with the default file, a suite without gates there (seeds, frames)
+    runs ungated and says so.
     """
     suite = load_suite(suite_name)
     if list_only:
@@ -59,10 +60,10 @@ def bench(suite_name: str, out: Path | None, list_only: bool, jobs: int | None, 
         return
     if out is None:
         raise click.UsageError("--out DIR is required (or --list)")
-    from benchmark.runner import OUTPUTS, BenchOptions, check_engine, dask_engine, run_suite
+    from benchmark.runner import JOBS_OR_DASK, OUTPUTS, BenchOptions, check_engine, dask_engine, run_suite
 
-    if jobs is not None and (workers is not None or scheduler is not None):
-        raise click.UsageError("give either --jobs (processes here) or --workers/--scheduler (Dask), not both")
+    if jobs is not None and (workers is not None or scheduler is not None):     # even --jobs 1
+        raise click.UsageError(JOBS_OR_DASK)
     opts = BenchOptions(out_dir=out, cache_dir=cache_dir or default_cache_dir(), jobs=jobs or 1,
                         figures=not no_figures, gates_file=gates_file or GATES_FILE, workers=workers,
                         scheduler=scheduler)

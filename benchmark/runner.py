@@ -34,6 +34,7 @@ from benchmark.suites import Run, Suite, apply_changes
 
 OUTPUTS = ("summary.json", "report.md")
 COMMAND = "em3d bench"
+JOBS_OR_DASK = "give either --jobs (processes on this machine) or --workers/--scheduler (Dask), not both"
 
 
 @dataclass(frozen=True)
@@ -289,8 +290,7 @@ def check_engine(opts: BenchOptions) -> None:
     from em3d_sim.cluster import check_cluster_options
 
     if opts.jobs > 1 and opts.on_dask:
-        raise InputError("give either --jobs (processes on this machine) or --workers/--scheduler (Dask), not both",
-                         field="--jobs")
+        raise InputError(JOBS_OR_DASK, field="--jobs")
     check_cluster_options(opts.workers, opts.scheduler, command=COMMAND)
 
 
@@ -362,8 +362,7 @@ def _on_dask(client: Any, runs: tuple[Run, ...], opts: BenchOptions,
     """
     from distributed import as_completed
 
-    remote = dataclasses.replace(opts, out_dir=Path(opts.out_dir).resolve(), cache_dir=Path(opts.cache_dir).resolve(),
-                                 gates_file=Path(opts.gates_file).resolve())
+    remote = dataclasses.replace(opts, out_dir=Path(opts.out_dir).resolve(), cache_dir=Path(opts.cache_dir).resolve())
     tag = uuid.uuid4().hex[:8]
     futs = {client.submit(worker, run, remote, key=f"em3d-bench-{tag}-{i}-{run.name}", pure=False): run
             for i, run in enumerate(runs)}

@@ -189,6 +189,31 @@ def test_rerun_on_a_joined_cluster_simulates_only_what_an_interruption_left_miss
         _without_engine(json.loads(json.dumps(local["runs"][1]["methods"], default=str)))
 
 
+def _dies_on(run, opts, *, name: str):
+    """A stand-in for ``_run_one_safe`` that kills its worker on run ``name`` and returns a row otherwise."""
+    if run.name == name:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return {"name": run.name, "scene": run.scene, "variable": None, "x": None, "changes": {}, "methods": {},
+            "cached": True}
+
+
+@pytest.mark.skipif(not HAS_SIM, reason="needs em3d[dist]")
+def test_a_run_whose_worker_keeps_dying_is_an_error_row_and_the_others_go_on(tmp_path):
+    import dask
+
+    from benchmark.runner import run_suite
+
+    suite = _suite(tmp_path)
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        summary = run_suite(suite, _opts(tmp_path, "out", workers=1, figures=False), progress=False,
+                            worker=functools.partial(_dies_on, name="calibration_sphere"))
+    assert [r["name"] for r in summary["runs"]] == ["tilted_plane", "calibration_sphere"]
+    assert summary["runs"][0].get("error") is None and summary["cached"] == 1
+    assert [e["run"] for e in summary["errors"]] == ["calibration_sphere"] and not summary["passed"]
+    assert summary["errors"][0]["error"].startswith("KilledWorker")
+    assert "**failed:** KilledWorker" in (tmp_path / "out" / "report.md").read_text()
+
+
 # ---------------------------------------------------------------------- refused before anything runs
 def _never_run(monkeypatch):
     import benchmark.runner as runner
@@ -209,6 +234,16 @@ def test_jobs_and_a_dask_cluster_are_exclusive(tmp_path, monkeypatch):
     assert res.exit_code == 2 and "give either --workers or --scheduler" in res.stderr
     res = CliRunner().invoke(main, ["bench", "--out", str(tmp_path / "out"), "--workers", "0"])
     assert res.exit_code == 2 and "--workers: must be >= 1, got 0" in res.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_run_suite_refuses_jobs_with_a_cluster_before_writing(tmp_path):
+    from em3d_core.errors import InputError
+
+    from benchmark.runner import run_suite
+
+    with pytest.raises(InputError, match="--jobs: give either --jobs"):
+        run_suite(_suite(tmp_path), _opts(tmp_path, "out", jobs=2, workers=2), progress=False)
     assert not (tmp_path / "out").exists()
 
 
