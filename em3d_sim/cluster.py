@@ -84,7 +84,8 @@ def dask_client(*, workers: int | None, scheduler: str | None, command: str,
     Parameters
     ----------
     workers : worker processes of the LocalCluster started here (default: the CPU count), one task
-        thread each. The cluster is closed on leaving.
+        thread each; they leave SIGINT to the client (:func:`_ignore_sigint`). The cluster is closed
+        on leaving.
     scheduler : address of an existing scheduler to join instead (left running on leaving).
     command : the command asking (named in the error when Dask is not installed).
     connect_timeout_s : how long to try reaching ``scheduler`` (default :data:`CONNECT_TIMEOUT_S`).
@@ -112,6 +113,8 @@ def dask_client(*, workers: int | None, scheduler: str | None, command: str,
             except (OSError, TimeoutError) as exc:
                 raise InputError(f"cannot reach the Dask scheduler ({exc})", field="--scheduler") from None
         try:
+            if cluster is not None:    # our own children: a Ctrl-C is the client's to handle
+                client.register_plugin(_initializer_plugin(_ignore_sigint, ()), name="em3d-ignore-sigint")
             if initializer is not None:
                 client.register_plugin(_initializer_plugin(initializer, initargs),
                                        name=f"em3d-init-{getattr(initializer, '__qualname__', 'fn')}")
@@ -128,6 +131,17 @@ def dask_client(*, workers: int | None, scheduler: str | None, command: str,
 def worker_count(client: Any) -> int:
     """How many workers the scheduler of ``client`` has now."""
     return len(client.scheduler_info().get("workers", {}))
+
+
+def _ignore_sigint() -> None:
+    """In a LocalCluster's worker: ignore SIGINT. A Ctrl-C in a terminal reaches the whole process
+    group; the client alone stops the work (cancels the tasks, closes the cluster, says
+    "interrupted"), instead of each worker printing its own KeyboardInterrupt traceback."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _initializer_plugin(fn: Callable[..., Any], args: tuple) -> Any:

@@ -190,25 +190,30 @@ def test_rerun_on_a_joined_cluster_simulates_only_what_an_interruption_left_miss
 
 
 def _dies_on(run, opts, *, name: str):
-    """A stand-in for ``_run_one_safe`` that kills its worker on run ``name`` and returns a row otherwise."""
+    """A stand-in for ``_run_one_safe`` that kills its worker on run ``name`` and returns a row otherwise
+    (with the worker's SIGINT handler)."""
     if run.name == name:
         os.kill(os.getpid(), signal.SIGKILL)
     return {"name": run.name, "scene": run.scene, "variable": None, "x": None, "changes": {}, "methods": {},
-            "cached": True}
+            "cached": True, "sigint": str(signal.getsignal(signal.SIGINT))}
 
 
 @pytest.mark.skipif(not HAS_SIM, reason="needs em3d[dist]")
 def test_a_run_whose_worker_keeps_dying_is_an_error_row_and_the_others_go_on(tmp_path):
+    """... and the local workers leave a Ctrl-C (SIGINT to the terminal's process group) to the client."""
     import dask
 
     from benchmark.runner import run_suite
 
     suite = _suite(tmp_path)
-    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
-        summary = run_suite(suite, _opts(tmp_path, "out", workers=1, figures=False), progress=False,
+    # one task at a time per worker, so the two runs go to the two workers: the death of one takes
+    # neither a second task queued there nor a finished result not yet gathered from it
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0, "distributed.scheduler.worker-saturation": 1.0}):
+        summary = run_suite(suite, _opts(tmp_path, "out", workers=2, figures=False), progress=False,
                             worker=functools.partial(_dies_on, name="calibration_sphere"))
     assert [r["name"] for r in summary["runs"]] == ["tilted_plane", "calibration_sphere"]
     assert summary["runs"][0].get("error") is None and summary["cached"] == 1
+    assert summary["runs"][0]["sigint"] == str(signal.SIG_IGN)
     assert [e["run"] for e in summary["errors"]] == ["calibration_sphere"] and not summary["passed"]
     assert summary["errors"][0]["error"].startswith("KilledWorker")
     assert "**failed:** KilledWorker" in (tmp_path / "out" / "report.md").read_text()
