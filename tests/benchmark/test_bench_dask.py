@@ -70,10 +70,12 @@ def _suite(tmp: Path):
     return load_suite("tiny", path=tmp / "suites.toml")
 
 
-def _opts(tmp: Path, name: str, **kw):
+def _opts(tmp: Path, name: str, *, cache: str | None = None, **kw):
+    """Options writing into ``tmp/name``, simulating into ``tmp/cache-<cache or name>``."""
     from benchmark.runner import BenchOptions
 
-    return BenchOptions(out_dir=tmp / name, cache_dir=tmp / f"cache-{name}", gates_file=tmp / "gates.toml", **kw)
+    return BenchOptions(out_dir=tmp / name, cache_dir=tmp / f"cache-{cache or name}", gates_file=tmp / "gates.toml",
+                        **kw)
 
 
 def _without_engine(x):
@@ -110,6 +112,8 @@ def local_and_dask(tmp_path_factory, psf_stack):
 
 @needs_sim
 def test_dask_summary_equals_the_local_one(local_and_dask):
+    from benchmark.baselines import METHODS
+
     tmp, suite, local, dask = local_and_dask
     assert not local["errors"] and not dask["errors"], (local["errors"], dask["errors"])
     assert (local["workers"], dask["workers"], dask["jobs"]) == (None, 2, 1)
@@ -117,7 +121,7 @@ def test_dask_summary_equals_the_local_one(local_and_dask):
     # the flat metrics of every run and method, value for value (NaN as NaN)
     on_disk = {k: json.loads((tmp / k / "summary.json").read_text()) for k in ("local", "dask")}
     flat = {k: {(r["name"], m): v["flat"] for r in s["runs"] for m, v in r["methods"].items()} for k, s in on_disk.items()}
-    assert len(flat["local"]) == 2 * 5 and flat["dask"] == flat["local"]
+    assert set(flat["local"]) == {(r.name, m) for r in suite.runs for m in METHODS} and flat["dask"] == flat["local"]
     assert any(isinstance(x, float) for f in flat["local"].values() for x in f.values())
     # groups, gates (one passes, one fails, in both) and everything else in summary.json
     assert [g["passed"] for g in on_disk["dask"]["gates"]] == [True, False]
@@ -175,7 +179,7 @@ def test_rerun_on_a_joined_cluster_simulates_only_what_an_interruption_left_miss
     marker = tmp / "killed"
     worker = functools.partial(_killed_before_the_rename, marker=str(marker))
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        again = run_suite(suite, _opts(tmp, "dask", scheduler=cluster.scheduler_address, figures=False),
+        again = run_suite(suite, _opts(tmp, "rerun", cache="dask", scheduler=cluster.scheduler_address, figures=False),
                           progress=False, worker=worker)
         with Client(cluster) as client:
             assert len(client.scheduler_info()["workers"]) == 1
