@@ -21,6 +21,9 @@ from typing import Any
 #: forward model, the camera model and the material library)
 SIMULATOR_CORE_FILES = ("em3d_core/camera.py", "em3d_core/stokes.py", "em3d_core/mosaic.py",
                         "em3d_core/io.py", "em3d_core/materials.toml")
+#: em3d_sim's files that never change a simulated frame: the dataset engine (a generated run's scene is
+#: in its key already) and the Dask cluster helpers
+SIMULATOR_EXCLUDED = ("em3d_sim/dataset/", "em3d_sim/cluster.py")
 
 
 def default_cache_dir() -> Path:
@@ -31,7 +34,7 @@ def default_cache_dir() -> Path:
 
 @lru_cache(maxsize=1)
 def simulator_version() -> str:
-    """Package version plus a short hash of the simulator's source files."""
+    """Package version plus a short hash of the simulator's source files (less :data:`SIMULATOR_EXCLUDED`)."""
     try:
         ver = version("em3d")
     except PackageNotFoundError:  # pragma: no cover - running from a source tree without install
@@ -39,6 +42,7 @@ def simulator_version() -> str:
     h = hashlib.sha256()
     sim_dir = _package_dir("em3d_sim")
     files = [(f"em3d_sim/{f.relative_to(sim_dir).as_posix()}", f) for f in sorted(sim_dir.rglob("*.py"))]
+    files = [(name, f) for name, f in files if not name.startswith(SIMULATOR_EXCLUDED)]
     files += [(name, _package_dir("em3d_core") / name.removeprefix("em3d_core/")) for name in SIMULATOR_CORE_FILES]
     for name, f in files:
         if f.is_file():
