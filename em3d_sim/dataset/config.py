@@ -23,7 +23,7 @@ SHAPES = ("sphere", "box", "cylinder", "disk", "plane", "mesh")
 MESH_KINDS = ("blob", "torus", "capsule", "cone")
 MATERIAL_MODELS = ("diffuse_polarized", "plastic")
 LIGHT_KINDS = ("floodlight", "ambient", "sun")
-TEXTURE_KINDS = ("noise", "checker")
+TEXTURE_KINDS = ("noise", "checker", "image")
 MIN_DISTANCE_M, MAX_DISTANCE_M = 0.5, 1.8   # the camera's working range (paper: 0.5-1.8 m)
 
 Range = tuple[float, float]
@@ -39,6 +39,9 @@ class CameraConfig:
     window_offset_px: int = 0               # largest shift of the window from the sensor centre
     spp: int = 16
     stokes: bool = True
+    #: optional windows (width, height) to draw from per sample, from a stream of their own; empty:
+    #: every sample has ``window_px`` (and the layout draws are those of a config without this key)
+    window_choices_px: tuple[tuple[int, int], ...] = ()
 
     def validate(self, where: str) -> None:
         if self.preset not in PRESETS:
@@ -47,6 +50,9 @@ class CameraConfig:
         w, h = self.window_px
         if w < 2 or h < 2 or w % 2 or h % 2:
             raise InputError(f"must be even and at least 2, got {list(self.window_px)}", field=f"{where}.window_px")
+        for i, (cw, ch) in enumerate(self.window_choices_px):
+            if cw < 2 or ch < 2 or cw % 2 or ch % 2:
+                raise InputError(f"must be even and at least 2, got {[cw, ch]}", field=f"{where}.window_choices_px[{i}]")
         if self.window_offset_px < 0 or self.window_offset_px % 2:
             raise InputError(f"must be even and >= 0, got {self.window_offset_px}",
                              field=f"{where}.window_offset_px")
@@ -87,9 +93,13 @@ class MaterialsConfig:
     ior: Range = (1.3, 1.8)
     albedo: Range = (0.2, 0.9)
     texture_probability: float = 0.5
-    texture_kinds: tuple[str, ...] = TEXTURE_KINDS
+    texture_kinds: tuple[str, ...] = ("noise", "checker")
     texture_scale_m: Range = (0.0005, 0.01)
     texture_contrast: Range = (0.1, 0.6)
+    #: greyscale image files for texture kind "image" (absolute once loaded: a config file's relative
+    #: paths resolve from its folder); an image's feature is ``texture_image_feature_px`` of its pixels
+    texture_images: tuple[str, ...] = ()
+    texture_image_feature_px: float = 8.0
 
     def validate(self, where: str) -> None:
         _scalar(self.library_probability, f"{where}.library_probability", lo=0.0, hi=1.0)
@@ -100,6 +110,12 @@ class MaterialsConfig:
         _choices(self.texture_kinds, TEXTURE_KINDS, f"{where}.texture_kinds")
         _range(self.texture_scale_m, f"{where}.texture_scale_m", lo=0.0, hi=1.0, open_lo=True)
         _range(self.texture_contrast, f"{where}.texture_contrast", lo=0.0, hi=1.0)
+        if "image" in self.texture_kinds and not self.texture_images:
+            raise InputError("texture kind 'image' needs materials.texture_images", field=f"{where}.texture_kinds")
+        for i, img in enumerate(self.texture_images):
+            if not Path(img).is_file():
+                raise InputError(f"texture image {img!r} not found", field=f"{where}.texture_images[{i}]")
+        _scalar(self.texture_image_feature_px, f"{where}.texture_image_feature_px", lo=1e-3, hi=1e6)
 
 
 @dataclass(frozen=True)
@@ -169,8 +185,13 @@ class DatasetConfig:
 
 
 def config_from_dict(data: dict[str, Any], *, path: str | Path | None = None) -> DatasetConfig:
-    """Validate parsed TOML over the defaults; errors name ``path`` and the key."""
+    """Validate parsed TOML over the defaults; errors name ``path`` and the key.
+
+    ``materials.texture_images`` given relative resolve from ``path``'s folder (or the working
+    directory) and are kept absolute.
+    """
     try:
+        data = _absolute_images(data, Path(path).resolve().parent if path is not None else Path.cwd())
         merged = _merge(_default_dict(), data, "")
         cfg = build_dataclass(DatasetConfig, merged, "")
         cfg.validate()
@@ -200,7 +221,32 @@ def config_to_dict(cfg: DatasetConfig) -> dict[str, Any]:
     return conv(cfg)
 
 
+#: keys added after the first datasets were made, with the values that reproduce those datasets: a
+#: dataset's identity (its configuration hash) leaves them out while they hold these values
+OPTIONAL_KEYS: dict[tuple[str, str], Any] = {("camera", "window_choices_px"): [],
+                                             ("materials", "texture_images"): [],
+                                             ("materials", "texture_image_feature_px"): 8.0}
+
+
+def config_identity(cfg: DatasetConfig) -> dict[str, Any]:
+    """:func:`config_to_dict` without the :data:`OPTIONAL_KEYS` that hold their neutral values, so a
+    configuration that uses none of them hashes as it did before they existed."""
+    d = config_to_dict(cfg)
+    for (table_name, key), neutral in OPTIONAL_KEYS.items():
+        if d[table_name][key] == neutral:
+            del d[table_name][key]
+    return d
+
+
 # ------------------------------------------------------------------------------------------ helpers
+def _absolute_images(data: dict[str, Any], base: Path) -> dict[str, Any]:
+    mats = data.get("materials")
+    if not isinstance(mats, dict) or not isinstance(mats.get("texture_images"), list):
+        return data
+    imgs = [str((base / p).resolve()) if isinstance(p, str) else p for p in mats["texture_images"]]
+    return {**data, "materials": {**mats, "texture_images": imgs}}
+
+
 def _default_dict() -> dict[str, Any]:
     return tomllib.loads(DEFAULT_CONFIG_PATH.read_text())
 

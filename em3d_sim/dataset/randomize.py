@@ -44,6 +44,12 @@ def sample_seeds(dataset_seed: int, index: int) -> tuple[np.random.Generator, in
     return np.random.default_rng(layout), int(noise.generate_state(1, dtype=np.uint32)[0])
 
 
+def window_seed_sequence(dataset_seed: int, index: int) -> np.random.SeedSequence:
+    """The stream of sample ``index``'s window choice (``camera.window_choices_px``): the third child
+    of its stream, so that drawing a window leaves the layout and noise streams as they were."""
+    return np.random.SeedSequence(int(dataset_seed), spawn_key=(int(index), 2))
+
+
 def sample_id(index: int) -> str:
     """Folder name and manifest id of sample ``index``."""
     return f"sample_{int(index):06d}"
@@ -80,10 +86,23 @@ def _camera(preset: str):
     return preset_camera(preset)
 
 
-def window_roi(cfg: DatasetConfig, rng: np.random.Generator) -> tuple[int, int, int, int]:
-    """Sensor window (x, y, w, h): centred, shifted by an even offset of at most ``window_offset_px``."""
+def window_size(cfg: DatasetConfig, index: int) -> tuple[int, int]:
+    """Window (width, height) of sample ``index``: ``camera.window_px``, or one of
+    ``camera.window_choices_px`` drawn uniformly from :func:`window_seed_sequence`."""
+    choices = cfg.camera.window_choices_px
+    if not choices:
+        return cfg.camera.window_px
+    rng = np.random.default_rng(window_seed_sequence(cfg.seed, index))
+    w, h = choices[int(rng.integers(len(choices)))]
+    return int(w), int(h)
+
+
+def window_roi(cfg: DatasetConfig, rng: np.random.Generator, size: tuple[int, int] | None = None
+               ) -> tuple[int, int, int, int]:
+    """Sensor window (x, y, w, h) of ``size`` (default ``camera.window_px``): centred, shifted by an
+    even offset of at most ``window_offset_px``."""
     sensor = _camera(cfg.camera.preset).sensor
-    w, h = cfg.camera.window_px
+    w, h = size or cfg.camera.window_px
     if w > sensor.width_px or h > sensor.height_px:
         raise InputError(f"window {w}x{h} exceeds the {sensor.width_px}x{sensor.height_px} sensor",
                          field="camera.window_px")
@@ -109,14 +128,15 @@ def randomize_sample(cfg: DatasetConfig, index: int, *, library: tuple[str, ...]
     -------
     dict with ``id`` (str), ``index``, ``seed`` (the simulator's uint32 seed), ``scene`` (a scene
     description in the ``scenes/*.toml`` schema; mesh paths are relative to the sample folder) and
-    ``meshes`` (file name -> parameters for :func:`build_mesh`).
+    ``meshes`` (file name -> parameters for :func:`build_mesh`) and ``textures`` (file name -> the
+    absolute path of the image to copy there, for image textures).
     """
     if index < 0:
         raise InputError(f"sample index must be >= 0, got {index}", field="index")
     lib = resolve_library(cfg) if library is None else tuple(library)
     rng, sim_seed = sample_seeds(cfg.seed, index)
     cam = _camera(cfg.camera.preset)
-    roi = window_roi(cfg, rng)
+    roi = window_roi(cfg, rng, window_size(cfg, index))
     f_px = cam.focal_px
     cu, cv = cam.with_roi(roi).principal_point_px
     # direction (x/z, y/z) of the ray through the window centre
@@ -127,6 +147,7 @@ def randomize_sample(cfg: DatasetConfig, index: int, *, library: tuple[str, ...]
     n_obj = int(rng.integers(oc.count[0], oc.count[1] + 1))
     objects: list[dict[str, Any]] = []
     meshes: dict[str, dict[str, Any]] = {}
+    textures: dict[str, str] = {}
     for i in range(n_obj):
         z = float(rng.uniform(*oc.distance_m))
         fov = roi[2] * z / f_px                               # field width at depth z (m)
@@ -158,7 +179,7 @@ def randomize_sample(cfg: DatasetConfig, index: int, *, library: tuple[str, ...]
             rot = [float(a) for a in rng.uniform(-180, 180, size=3)]
         obj["position"] = pos
         obj["rotation_deg"] = rot
-        obj["material"] = _material(cfg, rng, lib)
+        obj["material"] = _material(cfg, rng, lib, textures)
         obj["score"] = True
         objects.append(obj)
 
@@ -169,7 +190,7 @@ def randomize_sample(cfg: DatasetConfig, index: int, *, library: tuple[str, ...]
         wall_mat: dict[str, Any] = {"model": "diffuse_polarized", "ior": float(rng.uniform(*bc.ior)),
                                     "albedo": float(rng.uniform(*bc.albedo))}
         if rng.uniform() < cfg.materials.texture_probability:
-            wall_mat["texture"] = _texture(cfg, rng)
+            wall_mat["texture"] = _texture(cfg, rng, textures)
         objects.append({"name": "wall", "shape": "plane", "size": [3.0 * fov, 3.0 * fov * aspect],
                         "position": [float(axis[0] * zw), float(axis[1] * zw), zw],
                         "rotation_deg": [0.0, 0.0, 0.0], "material": wall_mat, "score": False})
@@ -195,28 +216,55 @@ def randomize_sample(cfg: DatasetConfig, index: int, *, library: tuple[str, ...]
         "lights": lights,
         "objects": objects,
     }
-    return {"id": sample_id(index), "index": int(index), "seed": sim_seed, "scene": scene, "meshes": meshes}
+    return {"id": sample_id(index), "index": int(index), "seed": sim_seed, "scene": scene, "meshes": meshes,
+            "textures": textures}
 
 
 def _log_uniform(rng: np.random.Generator, r: tuple[float, float]) -> float:
     return float(math.exp(rng.uniform(math.log(r[0]), math.log(r[1]))))
 
 
-def _texture(cfg: DatasetConfig, rng: np.random.Generator) -> dict[str, Any]:
+@functools.lru_cache(maxsize=32)
+def image_width_px(path: str) -> int:
+    """The width in pixels of the image file ``path`` (its header only)."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return int(im.size[0])
+
+
+def texture_file_name(k: int, path: str) -> str:
+    """The name of texture image ``k`` of ``materials.texture_images`` beside the scene file."""
+    return f"texture_{k}{Path(path).suffix.lower()}"
+
+
+def _texture(cfg: DatasetConfig, rng: np.random.Generator, textures: dict[str, str]) -> dict[str, Any]:
+    """A texture table; for kind "image" (only then is an image drawn) the image's file name, which
+    ``textures`` maps to its source, and the side one copy covers, so that
+    ``texture_image_feature_px`` of its pixels span the drawn feature size."""
     mc = cfg.materials
     kind = str(mc.texture_kinds[int(rng.integers(len(mc.texture_kinds)))])
-    return {"kind": kind, "scale_m": _log_uniform(rng, mc.texture_scale_m),
+    if kind != "image":
+        return {"kind": kind, "scale_m": _log_uniform(rng, mc.texture_scale_m),
+                "contrast": float(rng.uniform(*mc.texture_contrast))}
+    k = int(rng.integers(len(mc.texture_images)))
+    src = mc.texture_images[k]
+    name = texture_file_name(k, src)
+    textures[name] = src
+    feature = _log_uniform(rng, mc.texture_scale_m)
+    return {"kind": kind, "path": name, "scale_m": feature * image_width_px(src) / mc.texture_image_feature_px,
             "contrast": float(rng.uniform(*mc.texture_contrast))}
 
 
-def _material(cfg: DatasetConfig, rng: np.random.Generator, library: tuple[str, ...]) -> str | dict[str, Any]:
+def _material(cfg: DatasetConfig, rng: np.random.Generator, library: tuple[str, ...],
+              textures: dict[str, str]) -> str | dict[str, Any]:
     mc = cfg.materials
     if library and rng.uniform() < mc.library_probability:
         return library[int(rng.integers(len(library)))]
     mat: dict[str, Any] = {"model": str(mc.models[int(rng.integers(len(mc.models)))]),
                            "ior": float(rng.uniform(*mc.ior)), "albedo": float(rng.uniform(*mc.albedo))}
     if rng.uniform() < mc.texture_probability:
-        mat["texture"] = _texture(cfg, rng)
+        mat["texture"] = _texture(cfg, rng, textures)
     return mat
 
 

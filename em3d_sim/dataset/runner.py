@@ -5,6 +5,7 @@ Layout of a dataset folder ``DIR``::
     DIR/dataset.json          the configuration (without ``n``) and material library it was made with
     DIR/manifest.jsonl        one line per finished sample (see :mod:`em3d_sim.dataset.manifest`)
     DIR/samples/sample_000000/ raw.png camera.toml truth.exr [stokes.exr] meta.json scene.toml [mesh_*.ply]
+                              [texture_*.png: the image textures it uses, copied]
     DIR/.tmp/                 samples being written (a kill leaves debris here; the next run clears it)
     DIR/.lock                 held by the one client writing the folder (released even on SIGKILL)
 
@@ -45,7 +46,7 @@ import numpy as np
 from em3d_core.errors import InputError
 from em3d_core.io import prepare_out_dir, read_json, write_json
 
-from em3d_sim.dataset.config import DatasetConfig, config_to_dict
+from em3d_sim.dataset.config import DatasetConfig, config_identity
 from em3d_sim.dataset.manifest import Manifest, folder_checksums, fsync_path, fsync_tree
 from em3d_sim.dataset.randomize import randomize_sample, resolve_library, sample_id, write_mesh
 
@@ -168,6 +169,8 @@ def run_sample(cfg: DatasetConfig, index: int, library: tuple[str, ...], root: s
         scene_path.write_text(f"# {spec['scene']['description']}\n" + tomli_w.dumps(spec["scene"]))
         for name, mesh in spec["meshes"].items():
             write_mesh(mesh, tmp / name)
+        for name, src in spec["textures"].items():      # image textures travel with their sample
+            shutil.copyfile(src, tmp / name)
         psf = worker_psf_stack(options["preset"]) if options["simulator"] else None
         t1 = time.perf_counter()
         fn = sample_fn or simulate_sample
@@ -404,7 +407,7 @@ def _run(cfg: DatasetConfig, root: Path, manifest: Manifest, todo: list[int], li
 # ------------------------------------------------------------------------------- the dataset folder
 def _identity(cfg: DatasetConfig, library: tuple[str, ...]) -> dict[str, Any]:
     """What makes a dataset this dataset: its configuration (``n`` aside) and its library materials."""
-    return {"config": {k: v for k, v in config_to_dict(cfg).items() if k != "n"}, "library": list(library)}
+    return {"config": {k: v for k, v in config_identity(cfg).items() if k != "n"}, "library": list(library)}
 
 
 def _config_sha256(cfg: DatasetConfig, library: tuple[str, ...]) -> str:

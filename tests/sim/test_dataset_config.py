@@ -199,3 +199,76 @@ def test_randomized_scenes_pass_the_scene_loader(tmp_path) -> None:
                 n_meshes += 1
                 assert obj.path == (d / o["path"]).resolve() and obj.path.stat().st_size > 0
     assert n_meshes > 0                                             # the mesh branch was exercised
+
+
+# ------------------------------------------------------------- optional keys: windows, image textures
+def _digest(cfg, n: int = 32) -> str:
+    import hashlib
+    import json
+
+    samples = [{k: v for k, v in randomize_sample(cfg, i).items() if k != "textures"} for i in range(n)]
+    return hashlib.sha256(json.dumps(samples, sort_keys=True).encode()).hexdigest()
+
+
+def test_configs_without_the_optional_keys_draw_the_scenes_they_drew_before_them() -> None:
+    """The digests of 32 samples each, computed at commit 3892fac (before window_choices_px and image
+    textures existed): existing configurations must keep drawing the same scenes, byte for byte."""
+    variant = config_from_dict({"seed": 7, "camera": {"window_px": [512, 384], "window_offset_px": 64},
+                                "materials": {"texture_probability": 1.0, "library_probability": 0.2}})
+    assert _digest(DatasetConfig()) == "e94630f140c33116709fb1fbc4baca8d8ebbfa83e9b8af6fadb8870ec25d3f83"
+    assert _digest(variant) == "3039143aa39d4a769ab601084df6abd673773617cf74dfec6f7966ef952a8ebe"
+    assert all(not randomize_sample(variant, i)["textures"] for i in range(32))
+
+
+def test_the_optional_keys_at_their_neutral_values_leave_a_dataset_identity_as_it_was() -> None:
+    from em3d_sim.dataset.config import OPTIONAL_KEYS, config_identity
+
+    ident = config_identity(DatasetConfig())
+    for table_name, key in OPTIONAL_KEYS:
+        assert key not in ident[table_name]
+        assert key in config_to_dict(DatasetConfig())[table_name]
+    used = config_from_dict({"camera": {"window_choices_px": [[256, 256]]}})
+    assert config_identity(used)["camera"]["window_choices_px"] == [[256, 256]]
+
+
+def test_window_choices_come_from_a_stream_of_their_own() -> None:
+    """One choice equal to window_px draws exactly the scenes of a config without the key (the layout
+    stream is untouched); several choices give every choice, only choices, the same per seed."""
+    base = load_config(seed=21)
+    one = config_from_dict({"seed": 21, "camera": {"window_choices_px": [list(base.camera.window_px)]}})
+    assert [randomize_sample(one, k) for k in range(10)] == [randomize_sample(base, k) for k in range(10)]
+    choices = [[256, 256], [384, 256], [512, 512]]
+    cfg = config_from_dict({"seed": 21, "camera": {"window_choices_px": choices, "window_offset_px": 32}})
+    sizes = [tuple(randomize_sample(cfg, k)["scene"]["camera"]["roi"][2:]) for k in range(30)]
+    assert set(sizes) == {tuple(c) for c in choices}
+    assert sizes == [tuple(randomize_sample(cfg, k)["scene"]["camera"]["roi"][2:]) for k in range(30)]
+    with pytest.raises(InputError, match="even"):
+        config_from_dict({"camera": {"window_choices_px": [[255, 256]]}})
+
+
+def test_image_textures_name_their_source_and_span_the_drawn_feature_size(tmp_path) -> None:
+    from PIL import Image
+
+    for name, w in (("a.png", 64), ("b.png", 128)):
+        Image.fromarray(np.full((32, w), 100, np.uint8)).save(tmp_path / name)
+    (tmp_path / "c.toml").write_text(
+        'seed = 4\n[materials]\nlibrary_probability = 0.0\ntexture_probability = 1.0\ntexture_kinds = ["image"]\n'
+        'texture_images = ["a.png", "b.png"]\ntexture_scale_m = [0.001, 0.002]\ntexture_image_feature_px = 4.0\n')
+    cfg = load_config(tmp_path / "c.toml")
+    assert cfg.materials.texture_images == (str(tmp_path / "a.png"), str(tmp_path / "b.png"))
+    seen = set()
+    for k in range(12):
+        s = randomize_sample(cfg, k)
+        for o in s["scene"]["objects"]:
+            tex = o["material"]["texture"]
+            assert tex["kind"] == "image" and 0.1 <= tex["contrast"] <= 0.6
+            src = s["textures"][tex["path"]]
+            width = {"a.png": 64, "b.png": 128}[src.rsplit("/", 1)[-1]]
+            feature_m = tex["scale_m"] * 4.0 / width          # 4 of the image's pixels per feature
+            assert 0.001 <= feature_m <= 0.002
+            seen.add(src)
+    assert len(seen) == 2
+    with pytest.raises(InputError, match="texture_images"):
+        config_from_dict({"materials": {"texture_kinds": ["image"]}})
+    with pytest.raises(InputError, match="not found"):
+        config_from_dict({"materials": {"texture_images": [str(tmp_path / "none.png")]}})
