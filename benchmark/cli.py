@@ -42,7 +42,8 @@ def bench(suite_name: str, out: Path | None, list_only: bool, jobs: int, force: 
         for r in suite.runs:
             extra = [f"roi={list(r.roi)}" if r.roi else "", f"spp={r.spp}" if r.spp else "",
                      f"{r.variable}={r.x:g}" if r.variable else ""]
-            click.echo(f"  {r.name:<36} scenes/{r.scene}.toml {' '.join(e for e in extra if e)}")
+            where = r.description if r.config is not None else f"scenes/{r.scene}.toml"
+            click.echo(f"  {r.name:<36} {where} {' '.join(e for e in extra if e)}".rstrip())
         for g in suite.groups:
             click.echo(f"  group {g.name} ({g.kind}): {', '.join(g.runs)}")
         return

@@ -20,7 +20,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from em3d_core.io import read_json, read_toml, write_json
+from em3d_core.io import read_json, write_json
 from em3d_core.metrics import as_float, flat_metrics, load_truth, score_arrays
 
 from benchmark import groups as group_metrics
@@ -59,10 +59,11 @@ def _share_threads(threads: int) -> None:
 
 
 def resolve_scene(run: Run):
-    """The validated :class:`em3d_sim.scene.Scene` of ``run`` (its scene file plus its changes)."""
+    """The validated :class:`em3d_sim.scene.Scene` of ``run`` (its scene file, or its generated scene,
+    plus its changes)."""
     from em3d_sim.scene import scene_from_dict
 
-    data = read_toml(run.scene_path, what="scene file")
+    data = run.scene_data()
     changes = dict(run.changes)
     if run.roi is not None:
         changes["camera.roi"] = list(run.roi)

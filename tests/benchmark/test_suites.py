@@ -1,10 +1,13 @@
 """Suites: every scene file loads, sweeps expand, scene changes land where the dotted key says."""
 from __future__ import annotations
 
+import json
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
+from click.testing import CliRunner
 
 from em3d_core.errors import InputError
 
@@ -85,3 +88,106 @@ def test_bad_suites_are_input_errors(tmp_path):
         load_suite("s", path=bad)
     with pytest.raises(InputError, match="unknown suite"):
         load_suite("nope", path=bad)
+
+
+# ------------------------------------------------------------------------------ generated suites
+GENERALIZATION = ("generalization", "generalization-holdout", "generalization-short")
+
+
+def test_generated_runs_are_the_randomizer_s_scenes_fixed_by_their_seed():
+    """Each generated run carries sample k of benchmark/generalization.toml at its seed: the same
+    scene dict on every load, the randomizer's own scene (name, description and texture sources
+    aside), and the scene sets of different seeds are disjoint."""
+    from benchmark.suites import CONFIG_DIR
+    from em3d_sim.dataset.config import config_from_dict
+    from em3d_sim.dataset.randomize import randomize_sample
+    from em3d_core.io import read_toml
+
+    suites = {name: load_suite(name) for name in GENERALIZATION}
+    assert [len(suites[n].runs) for n in GENERALIZATION] == [40, 40, 6]
+    again = load_suite("generalization")
+    assert [r.scene_json for r in again.runs] == [r.scene_json for r in suites["generalization"].runs]
+    data = read_toml(CONFIG_DIR / "generalization.toml")
+    data["materials"]["texture_images"] = [str(SCENES_DIR / p) for p in data["materials"]["texture_images"]]
+    cfg = config_from_dict({**data, "seed": 1001})
+    for k in (0, 7, 39):
+        run = suites["generalization"].runs[k]
+        assert run.name == f"gen1001-{k:03d}" and run.config == "generalization.toml"
+        spec = randomize_sample(cfg, k)
+        mine, theirs = json.loads(run.scene_json), spec["scene"]
+        for d in (mine, theirs):
+            for key in ("name", "description"):
+                d.pop(key)
+        for o in theirs["objects"]:        # a dataset sample names its copy; a run the source
+            tex = o["material"].get("texture") if isinstance(o["material"], dict) else None
+            if tex and tex["kind"] == "image":
+                tex["path"] = spec["textures"][tex["path"]]
+        assert mine == theirs
+    scenes = [{r.scene_json for r in suites[n].runs} for n in GENERALIZATION]
+    assert not (scenes[0] & scenes[1]) and not (scenes[0] & scenes[2]) and not (scenes[1] & scenes[2])
+
+
+def test_generalization_suite_spans_the_issue_s_ranges():
+    """Shapes, every material model (random and library), tilts <= 60 deg, 0.5-1.8 m, texture kinds
+    (noise, checker, image) with 0.1-3 mm features and 0.1-0.6 contrast, 512-1024 px windows; only
+    the randomized objects are scored, the wall never; the short suite at 512 px."""
+    pytest.importorskip("mitsuba")
+    from benchmark.runner import resolve_scene
+
+    shapes, models, kinds, windows = set(), set(), set(), set()
+    for name in ("generalization", "generalization-holdout"):
+        for run in load_suite(name).runs:
+            data = json.loads(run.scene_json)
+            scene = resolve_scene(run)
+            assert scene.render.spp == 4 and run.description in scene.description
+            x, y, w, h = scene.camera.roi
+            windows.add(w)
+            assert 512 <= w == h <= 1024
+            cam = scene.build_camera()
+            K = cam.intrinsics()
+            scored = [o for o in scene.objects if o.score]
+            assert scored and all(o.name != "wall" for o in scored)
+            assert all(not o.score for o in scene.objects if o.name == "wall")
+            for o, od in zip(scene.objects, data["objects"]):
+                if not o.score:
+                    continue
+                shapes.add(o.shape)
+                models.add(o.material.model)
+                assert 0.5 <= o.position[2] <= 1.8
+                u, v, _ = K @ np.asarray(o.position) / o.position[2]     # the centre is in the window
+                assert 0 <= u < w and 0 <= v < h
+                if o.shape == "plane":
+                    assert max(abs(a) for a in od["rotation_deg"][:2]) <= 60.0
+                tex = od["material"].get("texture") if isinstance(od["material"], dict) else None
+                if tex:
+                    kinds.add(tex["kind"])
+                    assert 0.1 <= tex["contrast"] <= 0.6
+                    assert o.material.texture.path is None or o.material.texture.path.is_file()
+    assert shapes == {"plane", "box", "sphere", "cylinder"}
+    assert models == {"diffuse_polarized", "plastic", "conductor", "dielectric"}
+    assert kinds == {"noise", "checker", "image"}
+    assert windows == {512, 768, 1024}
+    assert {resolve_scene(r).camera.roi[2] for r in load_suite("generalization-short").runs} == {512}
+
+
+def test_generated_runs_are_listed_with_their_description():
+    from benchmark.cli import bench
+
+    res = CliRunner().invoke(bench, ["--suite", "generalization-short", "--list"])
+    assert res.exit_code == 0, res.output
+    lines = [ln for ln in res.output.splitlines() if ln.strip().startswith("gen1000-")]
+    assert len(lines) == 6
+    assert all(" px; " in ln and " m" in ln and "spp=4" in ln for ln in lines)
+
+
+@pytest.mark.parametrize("entry, match", [
+    ('config = "no_such.toml"\nseed = 1\nn = 2', "no dataset configuration"),
+    ('config = "generalization.toml"\nseed = 1\nn = -2', "integer >= 0"),
+    ('config = "generalization.toml"\nseed = 1\nn = 2\ncount = 3', "unknown key 'count'"),
+    ('config = "generalization.toml"\nseed = 1\nn = 2\nset = { "objects.tilt_deg" = 95.0 }', "tilt_deg"),
+])
+def test_bad_generated_entries_are_input_errors(tmp_path, entry, match):
+    bad = tmp_path / "suites.toml"
+    bad.write_text(f"[s]\n[[s.generated]]\n{entry}\n")
+    with pytest.raises(InputError, match=match):
+        load_suite("s", path=bad)
