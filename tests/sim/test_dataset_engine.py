@@ -295,3 +295,26 @@ def test_interrupted_and_killed_clients_leave_complete_samples_and_no_workers(tm
     for sid, rec in records.items():
         assert rec["status"] == "done" and folder_checksums(out / "samples" / sid) == rec["files"]
     assert not verify_dataset(out).ok                               # the rest is missing (a rerun: the tests above)
+
+
+def test_a_sample_carries_copies_of_its_image_textures(tmp_path: Path) -> None:
+    """With image textures, each sample folder holds the images its scene names (byte copies of the
+    sources), so its scene.toml loads on its own; without them no texture file is written."""
+    pytest.importorskip("mitsuba")
+    from em3d_sim.scene import load_scene
+
+    textures = Path(__file__).resolve().parents[2] / "scenes" / "textures"
+    cfg = config_from_dict({"n": 4, "seed": 9, "camera": {"window_px": [16, 12], "spp": 1},
+                            "materials": {"library_probability": 0.0, "texture_probability": 1.0,
+                                          "texture_kinds": ["image"],
+                                          "texture_images": [str(textures / "brick.png"), str(textures / "grass.png")]}})
+    files = _reference_bytes(cfg, 1, tmp_path)
+    spec = randomize_sample(cfg, 1)
+    assert spec["textures"] and set(spec["textures"]) <= set(files)
+    for name, src in spec["textures"].items():
+        assert files[name] == Path(src).read_bytes()
+    folder = tmp_path / "ref1" / "samples" / spec["id"]
+    scene = load_scene(folder / "scene.toml")
+    paths = {o.material.texture.path for o in scene.objects if o.material.texture is not None}
+    assert paths and all(p.parent == folder.resolve() for p in paths)
+    assert not any(n.startswith("texture_") for n in _reference_bytes(CFG, 1, tmp_path / "plain"))
