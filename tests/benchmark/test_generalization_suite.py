@@ -14,11 +14,10 @@ import math
 import pytest
 from click.testing import CliRunner
 
+from benchmark.baselines import METHODS
 from benchmark.suites import load_suite
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("mitsuba") is None, reason="the benchmark simulates: needs em3d[sim]")
-
-METHODS = {"dh_raw", "dh_completed", "sfp_only", "em3d_paper", "em3d_improved"}
 
 
 def test_generalization_short_suite_simulates_scores_and_passes_its_gates(tmp_path, psf_stack):
@@ -40,13 +39,14 @@ def test_generalization_short_suite_simulates_scores_and_passes_its_gates(tmp_pa
     for run, row in zip(suite.runs, summary["runs"]):
         assert row["roi"][2:] == [512, 512] and row["spp"] == 4
         assert run.description in row["description"]            # the report names shape, material, ...
-        assert set(row["methods"]) == METHODS
+        assert set(row["methods"]) == set(METHODS)
         for m, v in row["methods"].items():
             depth = v["metrics"]["depth"]
             assert depth["n_scored"] > 0, f"{row['name']}: no scored pixel for {m}"
             if depth["n_valid"]:
                 assert math.isfinite(depth["normalized_error"]) and depth["rmse_mm"] >= 0
         assert row["methods"]["em3d_improved"]["metrics"]["depth"]["n_valid"] > 0
+        assert math.isfinite(row["methods"]["em3d_improved"]["flat"]["shape.relief_error_mm"])
     # the same suite loaded again resolves to the same simulations: a second bench run only reconstructs
     for run, row in zip(load_suite("generalization-short").runs, summary["runs"]):
         sim_dir, cached, _, key = simulate_cached(run, default_cache_dir())
