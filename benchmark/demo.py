@@ -1,14 +1,24 @@
 """``em3d demo`` (``make demo``): simulate a built-in scene, reconstruct it, score it, draw the figures.
 
-The default is a window on the paper's Fig. 3c scene, a nearly transparent glass beaker before a
-textured wall: the frame is simulated (or taken from the benchmark's simulation cache), reconstructed
-with every method of the benchmark (DH-PSF only, SfP only, EM3D paper, EM3D improved), scored against
-the truth, and the figures and a short summary are written to the output folder. A few minutes at
-most on 2 cores (most of it building the PSF stack the first time).
+The default is a 1024 x 1024 px window on the cardboard box of the paper's Fig. S18a
+(``scenes/s18_cardboard_box.toml``, 0.6 m, turned 30 deg) centred on its front vertical edge, so the
+window holds the two faces meeting there (585-617 mm). The frame is simulated (or taken from the
+benchmark's simulation cache), reconstructed by every method of the benchmark
+(:mod:`benchmark.baselines`: DH-PSF only, SfP only, EM3D paper, EM3D improved), scored against the
+truth, and drawn. The improved reconstruction is also written the way ``em3d reconstruct`` writes it
+(``reconstruction/``: depth and normals EXR, ``result.json``, ``pointcloud.ply``) and scored the way
+``em3d score`` scores it (``metrics.json``).
+
+Outputs in ``--out``: ``summary.json`` and ``report.md`` (every method's metrics, like ``em3d bench``),
+``metrics.json``, ``reconstruction/`` and the figures under ``scenes/<scene>/``: ``depth.png``,
+``methods.png``, ``ns.png`` (the benchmark's), ``normals.png`` and ``pointcloud.png``.
 """
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -17,11 +27,136 @@ from em3d_core.metrics import as_float
 
 from benchmark.suites import SCENES_DIR, Run
 
-#: the built-in demo: scene stem, sensor window (x, y, w, h; centred on the optical axis), samples
-DEMO_SCENE = "fig3c_glass_beaker"
-DEMO_ROI = (1096, 896, 256, 256)
+#: the built-in demo: scene stem, sensor window (x, y, w, h: the box's front edge at column ~1622 of
+#: the sensor, in the middle; 1024 px = 38 mm at 0.6 m), samples per pixel
+DEMO_SCENE = "s18_cardboard_box"
+DEMO_ROI = (1110, 512, 1024, 1024)
 DEMO_SPP = 16
-OUTPUTS = ("summary.json", "report.md", "metrics.json")
+OUTPUTS = ("summary.json", "report.md", "metrics.json", "reconstruction", "scenes")
+#: the method whose reconstruction the demo writes, scores into metrics.json and draws in 3-D
+MAIN_METHOD = "em3d_improved"
+
+
+@dataclass(frozen=True)
+class Column:
+    """A column of the printed table: the first of ``keys`` (flat metric -> header) that some method
+    has, its values times ``scale`` in format ``fmt``."""
+
+    keys: tuple[tuple[str, str], ...]
+    scale: float = 1.0
+    fmt: str = ".2f"
+
+
+#: the printed table: the shape metrics where the metrics have them, the depth and normal ones else
+COLUMNS = (
+    Column((("depth.normalized_error", "dz/z %"),), 100.0, ".3f"),
+    Column((("shape.relief_error_mm", "relief mm"), ("depth.rmse_mm", "RMSE mm")), 1.0, ".2f"),
+    Column((("shape.relief_error_rel", "relief rel"),), 1.0, ".3f"),
+    Column((("shape.normal_error_median_deg", "normal med deg"), ("normals.median_deg", "normal med deg")), 1.0, ".1f"),
+    Column((("normals.within_11.25_deg", "<11.25deg %"),), 100.0, ".1f"),
+    Column((("azimuth.accuracy", "azimuth %"),), 100.0, ".1f"),
+    Column((("depth.completeness", "complete %"),), 100.0, ".1f"),
+)
+
+
+def method_table(methods: dict[str, dict[str, Any]], columns: tuple[Column, ...] = COLUMNS) -> str:
+    """The methods of a summary row (``{method: {"flat": {...}, "seconds": s}}``) as a text table.
+
+    Each column shows the first of its keys that any method has (a column none has is left out);
+    the last column is the method's run time (s). NaN (no value) prints as ``-``.
+    """
+    chosen = []
+    for col in columns:
+        for key, header in col.keys:
+            if any(key in v.get("flat", {}) for v in methods.values()):
+                chosen.append((key, header, col))
+                break
+    width = max([len("method")] + [len(m) for m in methods])
+    heads = [h for _, h, _ in chosen] + ["time s"]
+    lines = ["  ".join([f"{'method':<{width}}"] + [f"{h:>{max(8, len(h))}}" for h in heads])]
+    for m, v in methods.items():
+        cells = []
+        for key, header, col in chosen:
+            x = as_float(v.get("flat", {}).get(key)) * col.scale
+            cells.append(f"{format(x, col.fmt) if x == x else '-':>{max(8, len(header))}}")
+        t = as_float(v.get("seconds"))
+        cells.append(f"{format(t, '.2f') if t == t else '-':>8}")
+        lines.append("  ".join([f"{m:<{width}}"] + cells))
+    return "\n".join(lines)
+
+
+def centred_window(roi: tuple[int, int, int, int], size: int, sensor: tuple[int, int]) -> tuple[int, int, int, int]:
+    """A ``size`` x ``size`` window (pixels) with the centre of ``roi`` = (x, y, w, h), moved inside
+    the ``sensor`` = (width, height) where it would leave it, its origin even (the 2x2 mosaic)."""
+    x, y, w, h = roi
+    sw, sh = sensor
+    if size < 2 or size % 2 or size > min(sw, sh):
+        raise ValueError(f"the window must be an even number of pixels from 2 to {min(sw, sh)}, got {size}")
+    x0 = min(max(0, 2 * round((x + w / 2 - size / 2) / 2)), sw - size)
+    y0 = min(max(0, 2 * round((y + h / 2 - size / 2) / 2)), sh - size)
+    return (int(x0), int(y0), int(size), int(size))
+
+
+def demo_run(scene: str, window: int | None, spp: int | None) -> Run:
+    """The :class:`Run` of the demo: ``scene`` at the demo's (or the scene file's) window and spp,
+    or a ``window`` x ``window`` px square on that window's centre."""
+    from em3d_core.errors import InputError
+
+    from benchmark.runner import resolve_scene
+
+    roi = DEMO_ROI if scene == DEMO_SCENE else None
+    spp = spp if spp is not None else (DEMO_SPP if scene == DEMO_SCENE else None)
+    if window is not None:
+        sensor = resolve_scene(Run(name=scene, scene=scene)).build_camera().sensor
+        try:
+            roi = centred_window(roi or tuple(sensor.roi), window, (sensor.width_px, sensor.height_px))
+        except ValueError as exc:
+            raise InputError(str(exc), field="--window") from None
+    return Run(name=scene, scene=scene, roi=roi, spp=spp)
+
+
+def write_reconstruction(sim_dir: Path, out_dir: Path):
+    """Reconstruct the simulated frame of ``sim_dir`` by :data:`MAIN_METHOD` and write it as
+    ``em3d reconstruct`` does (no stage figures) into ``out_dir``; returns the result."""
+    from em3d_core.camera import load_camera
+    from em3d_core.io import read_raw
+    from em3d_core.reconstruct import reconstruct, save_result
+
+    raw_path, cam_path = sim_dir / "raw.png", sim_dir / "camera.toml"
+    result = reconstruct(read_raw(raw_path), load_camera(cam_path), method=MAIN_METHOD.removeprefix("em3d_"))
+    save_result(result, out_dir, force=True, figures=False,
+                extra={"inputs": {"raw": str(raw_path), "camera": str(cam_path), "mask": None}})
+    return result
+
+
+def demo_figures(fig_dir: Path, scene: str, result, truth, metrics: dict[str, Any]) -> list[str]:
+    """``normals.png`` and ``pointcloud.png`` of the reconstruction ``result`` against ``truth`` (the
+    scored pixels only; each cloud subsampled to :data:`MAX_CLOUD_SIDE_PX` on the long side)."""
+    import numpy as np
+
+    from em3d_core.metrics import Recon, resample_truth
+    from em3d_core.pointcloud import depth_to_points
+    from em3d_core.reconstruct.grid import grid_rays
+    from em3d_core.recon_figures import MAX_CLOUD_SIDE_PX, save_pointcloud_figure, subsample
+
+    from benchmark.figures import METHOD_LABELS, normals_figure
+
+    label = METHOD_LABELS.get(MAIN_METHOD, MAIN_METHOD)
+    normals_figure(fig_dir / "normals.png", truth, Recon(z=result.depth, normals=result.normals), metrics,
+                   label=label)
+    mask = resample_truth(truth, result.depth.shape).mask
+    x, y, _ = grid_rays(result.camera, result.depth.shape, result.binning)
+    xt, yt = result.camera.pixel_rays()
+
+    def cloud(z, xx, yy, m):
+        pts, _ = depth_to_points(subsample(np.where(m, z, np.nan), MAX_CLOUD_SIDE_PX),
+                                 subsample(xx, MAX_CLOUD_SIDE_PX), subsample(yy, MAX_CLOUD_SIDE_PX))
+        return pts
+
+    save_pointcloud_figure([(cloud(truth.z, xt, yt, truth.mask), "truth"),
+                            (cloud(result.depth, x, y, mask), label)],
+                           fig_dir / "pointcloud.png", title=f"{scene}: points of the scored surface, camera frame")
+    return ["normals.png", "pointcloud.png"]
 
 
 @click.command("demo")
@@ -29,44 +164,55 @@ OUTPUTS = ("summary.json", "report.md", "metrics.json")
               help="Output folder.")
 @click.option("--scene", "scene", default=DEMO_SCENE, show_default=True,
               help="Scene of scenes/ (stem of the .toml file).")
+@click.option("--window", "window", type=int, default=None,
+              help=f"A square sensor window of this many pixels (even) on the centre of the demo's window "
+                   f"(default: the demo's {DEMO_ROI[2]} x {DEMO_ROI[3]} px, or the scene file's).")
+@click.option("--spp", "spp", type=click.IntRange(min=1), default=None,
+              help=f"Samples per pixel of the simulation (default {DEMO_SPP} for the demo scene, the scene "
+                   "file's for another).")
 @click.option("--force", is_flag=True, help="Overwrite an earlier demo's outputs in --out.")
-def demo(out: Path, scene: str, force: bool) -> None:
+def demo(out: Path, scene: str, window: int | None, spp: int | None, force: bool) -> None:
     """Simulate, reconstruct and score one built-in scene; print where the figures are and a summary."""
-    from em3d_core.commands.score import format_metrics
     from em3d_core.errors import InputError
+    from em3d_core.metrics import load_truth, score
 
     from benchmark.cache import default_cache_dir
     from benchmark.report import write_report
     from benchmark.runner import BenchOptions, run_one, versions
 
+    t0 = time.perf_counter()
     if not (SCENES_DIR / f"{scene}.toml").is_file():
         raise InputError(f"no scene scenes/{scene}.toml; choose one of "
                          f"{', '.join(sorted(p.stem for p in SCENES_DIR.glob('*.toml')))}", field="--scene")
+    run = demo_run(scene, window, spp)
     prepare_out_dir(out, list(OUTPUTS), force=force)
-    run = Run(name=scene, scene=scene, roi=DEMO_ROI if scene == DEMO_SCENE else None,
-              spp=DEMO_SPP if scene == DEMO_SCENE else None)
-    click.echo(f"em3d demo: {scene} (window {list(run.roi) if run.roi else 'of the scene file'}); "
-               "simulating (cached after the first time), reconstructing, scoring ...")
+    click.echo(f"em3d demo: {scene} (window {list(run.roi) if run.roi else 'of the scene file'}, "
+               f"{run.spp or 'the scene file'} spp); simulating (cached after the first time), "
+               "reconstructing with every method, scoring ...")
     opts = BenchOptions(out_dir=out, cache_dir=default_cache_dir())
     row = run_one(run, opts)
-    main = row["methods"].get("em3d_improved") or next(iter(row["methods"].values()))
-    write_json(out / "metrics.json", main["metrics"])
+    sim_dir = Path(row["sim_dir"])
+    fig_dir = out / "scenes" / run.name
+    t1 = time.perf_counter()
+    result = write_reconstruction(sim_dir, out / "reconstruction")
+    metrics = score(out / "reconstruction", sim_dir)          # exactly what em3d score writes
+    write_json(out / "metrics.json", metrics)
+    row["figures"] = list(row.get("figures", [])) + demo_figures(fig_dir, scene, result, load_truth(sim_dir),
+                                                                  metrics)
+    row["seconds_demo_outputs"] = time.perf_counter() - t1
     summary = {"suite": "demo", "description": f"em3d demo on {scene}", "runs": [row], "groups": {},
                "gates": [], "passed": True, "errors": [], "versions": versions(),
                "simulated": int(not row["cached"]), "cached": int(row["cached"]),
-               "seconds_total": row["seconds_total"], "sweep_figures": {}}
+               "seconds_total": time.perf_counter() - t0, "sweep_figures": {}}
     write_json(out / "summary.json", summary)
     write_report(out / "report.md", summary)
     click.echo(f"\n{row.get('description', '')}")
     took = "cached" if row["cached"] else f"{row['seconds_simulate']:.1f} s"
-    click.echo(f"simulation: {row['sim_dir']} ({took})")
-    click.echo("\nEM3D (improved) against the truth:")
-    click.echo(format_metrics(main["metrics"]))
-    click.echo("\nnormalized depth error per method:")
-    for m, v in row["methods"].items():
-        click.echo(f"  {m:<14} {100 * as_float(v['flat'].get('depth.normalized_error')):8.3f} %   "
-                   f"completeness {100 * as_float(v['flat'].get('depth.completeness')):5.1f} %   {v['seconds']:.2f} s")
-    figs = [out / "scenes" / scene / f for f in row.get("figures", [])]
-    click.echo("\nfigures:\n" + "\n".join(f"  {p}" for p in figs))
-    click.echo(f"report: {out / 'report.md'}")
-
+    click.echo(f"simulation: {sim_dir} ({took})")
+    click.echo("\nevery method against the truth (time: the method's reconstruction):")
+    click.echo(method_table(row["methods"]))
+    click.echo("\nfigures:\n" + "\n".join(f"  {fig_dir / f}" for f in row["figures"]))
+    click.echo(f"reconstruction ({MAIN_METHOD}, as em3d reconstruct writes it): {out / 'reconstruction'}"
+               f"  (pointcloud.ply: camera frame, metres)")
+    click.echo(f"metrics.json (em3d score of it): {out / 'metrics.json'}")
+    click.echo(f"report: {out / 'report.md'}  ({summary['seconds_total']:.1f} s in all)")

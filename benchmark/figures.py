@@ -3,7 +3,8 @@
 Per run: ``depth.png`` (truth depth, reconstructed depth, error map, a section profile like the last
 column of the paper's Fig. 3), ``methods.png`` (the DH-only / SfP-only / EM3D depths and errors side by
 side on one colour scale) and ``ns.png`` (n_s per object and method against the true index, like
-Fig. 4f). Per sweep: ``sweep_<variable>.png`` (errors against the swept variable, one line per method).
+Fig. 4f). For the demo, ``normals.png`` (true and reconstructed normals, their angle map; see
+:func:`normals_figure`). Per sweep: ``sweep_<variable>.png`` (errors against the swept variable, one line per method).
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from em3d_core.io import atomic_path
-from em3d_core.metrics import Recon, Truth, as_float, resample_truth
+from em3d_core.metrics import Recon, Truth, _angles_deg, as_float, resample_truth
 
 METHOD_LABELS = {"dh_raw": "DH-PSF only (raw)", "dh_completed": "DH-PSF only (completed)",
                  "sfp_only": "SfP only (n=1.5)", "em3d_paper": "EM3D (paper)", "em3d_improved": "EM3D (improved)"}
@@ -135,6 +136,42 @@ def run_figures(out_dir: Path, name: str, truth: Truth, recons: dict[str, Recon]
     a.set_title(f"{name}: n_s per object")
     save_figure(fig, out_dir / "ns.png")
     return ["depth.png", "methods.png", "ns.png"]
+
+
+def normal_rgb(n: np.ndarray) -> np.ndarray:
+    """(H, W, 3) unit normals as an RGB image: (n + 1) / 2 per component (camera frame), white where NaN."""
+    rgb = np.clip((np.asarray(n, float) + 1.0) / 2.0, 0.0, 1.0)
+    return np.where(np.isfinite(rgb).all(axis=-1, keepdims=True), rgb, 1.0)
+
+
+def normals_figure(path: Path, truth: Truth, recon: Recon, metrics: dict[str, Any], *,
+                   label: str = METHOD_LABELS["em3d_improved"], max_err_deg: float = 30.0) -> None:
+    """True normals, ``recon``'s normals and the angle between them (degrees) on the scored pixels.
+
+    The normals are drawn as RGB ((n + 1) / 2 of the camera-frame components, :func:`normal_rgb`)
+    on ``recon``'s grid (the truth area-averaged onto it); the angle map runs from 0 to
+    ``max_err_deg``; the titles carry ``metrics``'s (:func:`em3d_core.metrics.score_arrays`) normal
+    median and share within 11.25 deg.
+    """
+    plt = pyplot()
+    t = resample_truth(truth, recon.z.shape)
+    n = recon.normals if recon.normals is not None else np.full(recon.z.shape + (3,), np.nan)
+    n_true = np.where(t.mask[..., None], t.normals, np.nan)
+    err = np.where(t.mask, _angles_deg(n, t.normals), np.nan)
+    fig, ax = plt.subplots(1, 3, figsize=(13.5, 4.2), layout="constrained")
+    ax[0].imshow(normal_rgb(n_true))
+    ax[0].set_title("true normals (RGB = (n + 1) / 2)")
+    ax[1].imshow(normal_rgb(np.where(t.mask[..., None], n, np.nan)))
+    ax[1].set_title(f"{label} normals")
+    im = ax[2].imshow(err, cmap="magma", vmin=0.0, vmax=max_err_deg)
+    nm = metrics.get("normals", {})
+    ax[2].set_title(f"angle error (deg): median {as_float(nm.get('median_deg')):.1f}, "
+                    f"{100 * as_float(nm.get('within_11.25_deg')):.0f} % within 11.25")
+    fig.colorbar(im, ax=ax[2], shrink=0.8)
+    for a in ax:
+        a.set_xticks([])
+        a.set_yticks([])
+    save_figure(fig, path)
 
 
 def sweep_figure(path: Path, variable: str, rows: list[dict[str, Any]],

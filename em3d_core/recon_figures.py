@@ -18,7 +18,8 @@ import numpy as np
 if TYPE_CHECKING:
     from em3d_core.reconstruct import ReconstructionResult
 
-__all__ = ["save_stage_figures", "FIGURES", "MAX_SIDE_PX", "STYLE", "subsample"]
+__all__ = ["save_stage_figures", "save_pointcloud_figure", "FIGURES", "MAX_SIDE_PX", "MAX_CLOUD_SIDE_PX", "STYLE",
+           "subsample"]
 
 #: file name -> (title, [(map key, label, colour map)])
 FIGURES = {
@@ -36,6 +37,9 @@ FIGURES = {
 
 #: the long side of the subsample a map is drawn from (pixels)
 MAX_SIDE_PX = 512
+#: the long side of the grid subsample a point cloud is drawn from (pixels): at most ~16 k points a
+#: panel, which a 4-inch 3-D panel shows as a surface; more only costs time
+MAX_CLOUD_SIDE_PX = 128
 #: one style for every stage figure (matplotlib rc parameters)
 STYLE: dict[str, Any] = {
     "font.size": 8,
@@ -141,3 +145,62 @@ def save_stage_figures(result: "ReconstructionResult", out_dir: str | Path) -> l
             layouts[len(panels)].draw(images, _suptitle(name, title, result), out / name)
             written.append(out / name)
     return written
+
+
+def save_pointcloud_figure(clouds: list[tuple[np.ndarray, str]], path: str | Path, *, title: str = "",
+                           elev_deg: float = 25.0, azim_deg: float = -70.0) -> Path:
+    """A 3-D view of each point cloud of ``clouds`` side by side, coloured by depth; returns ``path``.
+
+    Parameters
+    ----------
+    clouds : (points, label) per panel; points (N, 3) in the camera frame (OpenCV: x right, y down,
+        z forward; metres), e.g. :func:`em3d_core.pointcloud.depth_to_points` of a
+        :func:`subsample` d grid. Non-finite points are left out.
+    path : the PNG to write (atomically).
+    title : the figure's title.
+    elev_deg, azim_deg : the view (matplotlib's elevation and azimuth, degrees).
+
+    The panels share their axes and colour limits (1st and 99th percentiles of Z over all clouds), so
+    two reconstructions of one scene compare point for point; the axes are in millimetres, drawn with
+    the camera's x to the right, its depth z going away and its -y up, at equal scale on all three.
+    """
+    import matplotlib
+    from matplotlib.figure import Figure
+
+    from em3d_core.io import atomic_path
+
+    pts = [np.asarray(p, float).reshape(-1, 3) for p, _ in clouds]
+    pts = [p[np.isfinite(p).all(axis=1)] * 1e3 for p in pts]
+    every = np.concatenate(pts) if pts else np.zeros((0, 3))
+    if every.size:
+        lo, hi = every.min(axis=0), every.max(axis=0)
+        zlim = tuple(float(v) for v in np.percentile(every[:, 2], [1, 99]))
+    else:
+        lo, hi, zlim = np.zeros(3), np.ones(3), (0.0, 1.0)
+    zlim = (zlim[0], zlim[1] if zlim[1] > zlim[0] else zlim[0] + 1e-9)
+    span = np.maximum(hi - lo, 1e-6)
+    with matplotlib.rc_context(STYLE):
+        fig = Figure(figsize=(PANEL_W_IN * max(1, len(clouds)), FIG_H_IN + 0.6), layout="constrained")
+        sc = None
+        for i, (p, (_, label)) in enumerate(zip(pts, clouds)):
+            ax = fig.add_subplot(1, len(clouds), i + 1, projection="3d")
+            # plotted axes: camera x, camera z (depth, away from the viewer), camera -y (up)
+            sc = ax.scatter(p[:, 0], p[:, 2], -p[:, 1], c=p[:, 2], cmap="viridis", vmin=zlim[0], vmax=zlim[1],
+                            s=2.0, linewidths=0, depthshade=False, rasterized=True)
+            ax.set_xlim(lo[0], hi[0])
+            ax.set_ylim(lo[2], hi[2])
+            ax.set_zlim(-hi[1], -lo[1])
+            ax.set_box_aspect((span[0], span[2], span[1]))
+            ax.view_init(elev=elev_deg, azim=azim_deg)
+            ax.set_xlabel("X (mm)")
+            ax.set_ylabel("Z (mm)")
+            ax.set_zlabel("-Y (mm)")
+            ax.tick_params(labelsize=6, pad=0)
+            ax.set_title(f"{label}: {p.shape[0]} points")
+        if sc is not None:
+            fig.colorbar(sc, ax=fig.axes, shrink=0.6, label="Z (mm)")
+        if title:
+            fig.suptitle(title)
+        with atomic_path(Path(path)) as tmp:
+            fig.savefig(tmp, format="png", bbox_inches="tight", pad_inches=0.15, metadata={"Software": None})
+    return Path(path)
