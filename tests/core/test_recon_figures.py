@@ -61,3 +61,26 @@ def test_subsample_takes_every_step_th_pixel_and_keeps_labels_exact():
     assert set(np.unique(s)) <= set(range(7))
     small = np.ones((40, 30))
     assert subsample(small).shape == (40, 30)
+
+
+# ------------------------------------------------------------------------------ point-cloud figure
+def _plane_cloud(tilt: float = 0.5, n: int = 30):
+    """Points of the plane Z = 0.6 + tilt X (metres) seen through an n x n grid of rays."""
+    x, y = np.meshgrid(np.linspace(-0.02, 0.02, n), np.linspace(-0.02, 0.02, n))
+    z = 0.6 / (1 - tilt * x)                     # the ray (x, y, 1) meets Z = 0.6 + tilt X there
+    return np.stack([x * z, y * z, z], axis=-1).reshape(-1, 3)
+
+
+def test_pointcloud_figure_is_a_drawn_deterministic_png(tmp_path):
+    from em3d_core.recon_figures import save_pointcloud_figure
+
+    pts = _plane_cloud()
+    with_nan = pts.copy()
+    with_nan[::7] = np.nan                       # dropped, not drawn at the origin
+    a = save_pointcloud_figure([(pts, "truth"), (with_nan, "recon")], tmp_path / "a.png", title="plane")
+    b = save_pointcloud_figure([(pts, "truth"), (with_nan, "recon")], tmp_path / "b.png", title="plane")
+    assert a.read_bytes() == b.read_bytes()
+    with Image.open(a) as im:
+        assert im.format == "PNG" and im.size[0] > 1.5 * im.size[1]     # two panels side by side
+        px = np.asarray(im.convert("RGB"))
+    assert len(np.unique(px.reshape(-1, 3), axis=0)) > 50          # points coloured by depth, not blank
