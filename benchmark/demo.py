@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import click
+import numpy as np
 
 from em3d_core.io import prepare_out_dir, write_json
 from em3d_core.metrics import as_float
@@ -39,48 +40,45 @@ MAIN_METHOD = "em3d_improved"
 
 @dataclass(frozen=True)
 class Column:
-    """A column of the printed table: the first of ``keys`` (flat metric -> header) that some method
-    has, its values times ``scale`` in format ``fmt``."""
+    """A column of the printed table: flat metric ``key`` (:func:`em3d_core.metrics.flat_metrics`)
+    under ``header``, its values times ``scale`` in format ``fmt``."""
 
-    keys: tuple[tuple[str, str], ...]
+    key: str
+    header: str
     scale: float = 1.0
     fmt: str = ".2f"
 
 
-#: the printed table: the shape metrics where the metrics have them, the depth and normal ones else
+#: the printed table: the paper's dz/z, the shape beside it (relief error with the level offsets
+#: removed, normal error), completeness; the time column follows
 COLUMNS = (
-    Column((("depth.normalized_error", "dz/z %"),), 100.0, ".3f"),
-    Column((("shape.relief_error_mm", "relief mm"), ("depth.rmse_mm", "RMSE mm")), 1.0, ".2f"),
-    Column((("shape.relief_error_rel", "relief rel"),), 1.0, ".3f"),
-    Column((("shape.normal_error_median_deg", "normal med deg"), ("normals.median_deg", "normal med deg")), 1.0, ".1f"),
-    Column((("normals.within_11.25_deg", "<11.25deg %"),), 100.0, ".1f"),
-    Column((("azimuth.accuracy", "azimuth %"),), 100.0, ".1f"),
-    Column((("depth.completeness", "complete %"),), 100.0, ".1f"),
+    Column("depth.normalized_error", "dz/z %", 100.0, ".3f"),
+    Column("shape.relief_error_mm", "relief mm", 1.0, ".2f"),
+    Column("shape.relief_error_rel", "relief rel", 1.0, ".3f"),
+    Column("shape.normal_error_median_deg", "normal med deg", 1.0, ".1f"),
+    Column("shape.normal_within_11.25_deg", "<11.25deg %", 100.0, ".1f"),
+    Column("shape.azimuth_accuracy", "azimuth %", 100.0, ".1f"),
+    Column("depth.completeness", "complete %", 100.0, ".1f"),
 )
 
 
 def method_table(methods: dict[str, dict[str, Any]], columns: tuple[Column, ...] = COLUMNS) -> str:
     """The methods of a summary row (``{method: {"flat": {...}, "seconds": s}}``) as a text table.
 
-    Each column shows the first of its keys that any method has (a column none has is left out);
-    the last column is the method's run time (s). NaN (no value) prints as ``-``.
+    The last column is the method's run time (s); a value that is NaN or absent prints as ``-``.
     """
-    chosen = []
-    for col in columns:
-        for key, header in col.keys:
-            if any(key in v.get("flat", {}) for v in methods.values()):
-                chosen.append((key, header, col))
-                break
     width = max([len("method")] + [len(m) for m in methods])
-    heads = [h for _, h, _ in chosen] + ["time s"]
-    lines = ["  ".join([f"{'method':<{width}}"] + [f"{h:>{max(8, len(h))}}" for h in heads])]
+    heads = [c.header for c in columns] + ["time s"]
+    widths = [max(8, len(h)) for h in heads]
+
+    def cell(x: float, fmt: str, w: int) -> str:
+        return f"{format(x, fmt) if np.isfinite(x) else '-':>{w}}"
+
+    lines = ["  ".join([f"{'method':<{width}}"] + [f"{h:>{w}}" for h, w in zip(heads, widths)])]
     for m, v in methods.items():
-        cells = []
-        for key, header, col in chosen:
-            x = as_float(v.get("flat", {}).get(key)) * col.scale
-            cells.append(f"{format(x, col.fmt) if x == x else '-':>{max(8, len(header))}}")
-        t = as_float(v.get("seconds"))
-        cells.append(f"{format(t, '.2f') if t == t else '-':>8}")
+        flat = v.get("flat", {})
+        cells = [cell(as_float(flat.get(c.key)) * c.scale, c.fmt, w) for c, w in zip(columns, widths)]
+        cells.append(cell(as_float(v.get("seconds")), ".2f", widths[-1]))
         lines.append("  ".join([f"{m:<{width}}"] + cells))
     return "\n".join(lines)
 

@@ -22,20 +22,17 @@ def _methods(**flat):
     return {m: {"flat": dict(f), "seconds": 1.5} for m, f in flat.items()}
 
 
-def test_table_shows_the_shape_metrics_where_there_are_some():
-    rows = _methods(a={"depth.normalized_error": 0.001, "depth.rmse_mm": 0.7, "normals.median_deg": 2.6,
-                       "depth.completeness": 1.0},
-                    b={"depth.normalized_error": 0.06, "depth.rmse_mm": float("nan"), "depth.completeness": 0.4})
+def test_table_has_a_column_per_metric_and_dashes_where_none():
+    rows = _methods(a={"depth.normalized_error": 0.001, "shape.relief_error_mm": 0.4, "shape.relief_error_rel": 0.06,
+                       "shape.normal_error_median_deg": 2.6, "depth.completeness": 1.0},
+                    b={"depth.normalized_error": 0.06, "shape.relief_error_mm": float("nan"),
+                       "depth.completeness": 0.4})
     head, a, b = method_table(rows).splitlines()
-    assert head.split() == ["method", "dz/z", "%", "RMSE", "mm", "normal", "med", "deg", "complete", "%", "time", "s"]
-    assert a.split() == ["a", "0.100", "0.70", "2.6", "100.0", "1.50"]
-    assert b.split() == ["b", "6.000", "-", "-", "40.0", "1.50"]          # NaN and absent print as -
-    rows["a"]["flat"].update({"shape.relief_error_mm": 0.4, "shape.relief_error_rel": 0.06,
-                              "shape.normal_error_median_deg": 2.5})
-    head, a, b = method_table(rows).splitlines()
-    assert "relief mm" in head and "relief rel" in head and "RMSE" not in head
-    assert a.split()[1:5] == ["0.100", "0.40", "0.060", "2.5"]
-    assert len(COLUMNS) == len({c.keys[0][0] for c in COLUMNS})
+    assert head.split()[:7] == ["method", "dz/z", "%", "relief", "mm", "relief", "rel"]
+    assert head.split()[-2:] == ["time", "s"]
+    assert a.split() == ["a", "0.100", "0.40", "0.060", "2.6", "-", "-", "100.0", "1.50"]
+    assert b.split() == ["b", "6.000", "-", "-", "-", "-", "-", "40.0", "1.50"]      # NaN and absent: -
+    assert len(head.split("  ")) >= len(COLUMNS) + 2
 
 
 def test_centred_window_keeps_the_centre_inside_the_sensor():
