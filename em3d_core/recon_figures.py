@@ -194,8 +194,8 @@ def save_pointcloud_figure(clouds: list[tuple[np.ndarray, str]], path: str | Pat
             ax.view_init(elev=elev_deg, azim=azim_deg)
             ax.set_xlabel("X (mm)")
             ax.set_ylabel("Z (mm)")
-            ax.set_zlabel("-Y (mm)")
-            ax.tick_params(labelsize=6, pad=0)
+            ax.set_zlabel("-Y (mm)", labelpad=-2)
+            ax.tick_params(labelsize=6, pad=-1)
             ax.set_title(f"{label}: {p.shape[0]} points")
         if sc is not None:
             fig.colorbar(sc, ax=fig.axes, shrink=0.6, label="Z (mm)")
