@@ -34,8 +34,9 @@ DEMO_SCENE = "s18_cardboard_box"
 DEMO_ROI = (1110, 512, 1024, 1024)
 DEMO_SPP = 16
 OUTPUTS = ("summary.json", "report.md", "metrics.json", "reconstruction", "scenes")
-#: the method whose reconstruction the demo writes, scores into metrics.json and draws in 3-D
-MAIN_METHOD = "em3d_improved"
+#: the method whose reconstruction the demo writes, scores into metrics.json and draws in 3-D: its
+#: name in the benchmark and its ``em3d reconstruct --method``
+MAIN_METHOD, MAIN_RECONSTRUCT_METHOD = "em3d_improved", "improved"
 
 
 @dataclass(frozen=True)
@@ -121,7 +122,7 @@ def write_reconstruction(sim_dir: Path, out_dir: Path):
     from em3d_core.reconstruct import reconstruct, save_result
 
     raw_path, cam_path = sim_dir / "raw.png", sim_dir / "camera.toml"
-    result = reconstruct(read_raw(raw_path), load_camera(cam_path), method=MAIN_METHOD.removeprefix("em3d_"))
+    result = reconstruct(read_raw(raw_path), load_camera(cam_path), method=MAIN_RECONSTRUCT_METHOD)
     save_result(result, out_dir, force=True, figures=False,
                 extra={"inputs": {"raw": str(raw_path), "camera": str(cam_path), "mask": None}})
     return result
@@ -130,8 +131,6 @@ def write_reconstruction(sim_dir: Path, out_dir: Path):
 def demo_figures(fig_dir: Path, scene: str, result, truth, metrics: dict[str, Any]) -> list[str]:
     """``normals.png`` and ``pointcloud.png`` of the reconstruction ``result`` against ``truth`` (the
     scored pixels only; each cloud subsampled to :data:`MAX_CLOUD_SIDE_PX` on the long side)."""
-    import numpy as np
-
     from em3d_core.metrics import Recon, resample_truth
     from em3d_core.pointcloud import depth_to_points
     from em3d_core.reconstruct.grid import grid_rays
