@@ -29,10 +29,12 @@ from em3d_core.metrics import as_float
 from benchmark.suites import SCENES_DIR, Run
 
 #: the built-in demo: scene stem, sensor window (x, y, w, h: the box's front edge at column ~1622 of
-#: the sensor, in the middle; 1024 px = 38 mm at 0.6 m), samples per pixel
+#: the sensor, in the middle; 1024 px = 38 mm at 0.6 m), samples per pixel (the scene file's 32 take
+#: 4x the render time, the bulk of the simulation; at 8 the improved method's dz/z is 0.12 %, at 16
+#: 0.10 %, the baselines' 4-6 % at either)
 DEMO_SCENE = "s18_cardboard_box"
 DEMO_ROI = (1110, 512, 1024, 1024)
-DEMO_SPP = 16
+DEMO_SPP = 8
 OUTPUTS = ("summary.json", "report.md", "metrics.json", "reconstruction", "scenes")
 #: the method whose reconstruction the demo writes, scores into metrics.json and draws in 3-D: its
 #: name in the benchmark and its ``em3d reconstruct --method``
