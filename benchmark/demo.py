@@ -5,9 +5,9 @@ The default is a 1024 x 1024 px window on the cardboard box of the paper's Fig. 
 window holds the two faces meeting there (585-617 mm). The frame is simulated (or taken from the
 benchmark's simulation cache), reconstructed by every method of the benchmark
 (:mod:`benchmark.baselines`: the flat planes, DH-PSF only, SfP only, EM3D paper, EM3D improved),
-scored against the truth, and drawn. The improved reconstruction is also written the way ``em3d reconstruct`` writes it
-(``reconstruction/``: depth and normals EXR, ``result.json``, ``pointcloud.ply``) and scored the way
-``em3d score`` scores it (``metrics.json``).
+scored against the truth, and drawn. The improved reconstruction is also written the way
+``em3d reconstruct`` writes it (``reconstruction/``: depth and normals EXR, ``result.json``,
+``pointcloud.ply``) and scored the way ``em3d score`` scores it (``metrics.json``).
 
 Outputs in ``--out``: ``summary.json`` and ``report.md`` (every method's metrics, like ``em3d bench``),
 ``metrics.json``, ``reconstruction/`` and the figures under ``scenes/<scene>/``: ``depth.png``,
