@@ -262,6 +262,61 @@ def relief_metrics(z: np.ndarray, z_true: np.ndarray, object_id: np.ndarray, mas
             "depth_range_mm": mean_range * 1e3, "n": total}
 
 
+@dataclass(frozen=True)
+class NormalErrors:
+    """Per-pixel normal errors of a reconstruction against the truth, computed once and reduced over
+    any mask (:func:`normal_stats`, :func:`azimuth_stats`).
+
+    Attributes
+    ----------
+    angle_deg : (H, W) angle between the normals (degrees), NaN where either is missing.
+    azimuth_scored : (H, W) bool, pixels with an azimuth to judge (true zenith at least the minimum,
+        both normals finite with an image-plane part).
+    azimuth_right : (H, W) bool, the reconstructed azimuth within 90 degrees of the true one.
+    """
+
+    angle_deg: np.ndarray
+    azimuth_scored: np.ndarray
+    azimuth_right: np.ndarray
+
+
+def normal_errors(n: np.ndarray, n_true: np.ndarray, *, min_zenith_deg: float = MIN_AZIMUTH_ZENITH_DEG
+                  ) -> NormalErrors:
+    """The :class:`NormalErrors` of normals ``n`` against ``n_true`` ((H, W, 3), renormalized here; zero
+    or NaN vectors count as missing). The zenith of ``min_zenith_deg`` is taken against the optical
+    axis (for this camera's narrow field of view within a degree of the per-pixel viewing ray)."""
+    nu, tu = _unit(n), _unit(n_true)
+    with np.errstate(invalid="ignore"):
+        ang = np.degrees(np.arccos(np.clip(np.sum(nu * tu, axis=-1), -1.0, 1.0)))
+        tilt = np.degrees(np.arccos(np.clip(np.abs(tu[..., 2]), 0.0, 1.0)))
+        dot = nu[..., 0] * tu[..., 0] + nu[..., 1] * tu[..., 1]
+        inplane = np.hypot(nu[..., 0], nu[..., 1])
+        scored = (tilt >= min_zenith_deg) & np.isfinite(dot) & (inplane > 1e-9)
+        return NormalErrors(angle_deg=ang, azimuth_scored=scored, azimuth_right=dot > 0)
+
+
+def normal_stats(err: NormalErrors, mask: np.ndarray, *,
+                 thresholds_deg: tuple[float, ...] = ANGLE_THRESHOLDS_DEG) -> dict[str, float]:
+    """:func:`normal_metrics` of precomputed errors over ``mask``."""
+    ang = err.angle_deg
+    vals = ang[np.asarray(mask, bool) & np.isfinite(ang)]
+    out: dict[str, float] = {"n": int(vals.size)}
+    if vals.size == 0:
+        out.update(mean_deg=float("nan"), median_deg=float("nan"))
+        out.update({f"within_{t:g}_deg": float("nan") for t in thresholds_deg})
+        return out
+    out.update(mean_deg=float(vals.mean()), median_deg=float(np.median(vals)))
+    out.update({f"within_{t:g}_deg": float(np.mean(vals < t)) for t in thresholds_deg})
+    return out
+
+
+def azimuth_stats(err: NormalErrors, mask: np.ndarray) -> dict[str, float]:
+    """:func:`azimuth_accuracy` of precomputed errors over ``mask``."""
+    sel = np.asarray(mask, bool) & err.azimuth_scored
+    count = int(sel.sum())
+    return {"accuracy": float(np.mean(err.azimuth_right[sel])) if count else float("nan"), "n": count}
+
+
 def normal_metrics(n: np.ndarray, n_true: np.ndarray, mask: np.ndarray, *,
                    thresholds_deg: tuple[float, ...] = ANGLE_THRESHOLDS_DEG) -> dict[str, float]:
     """Angular error between normals over the scored pixels where both are finite.
@@ -276,17 +331,7 @@ def normal_metrics(n: np.ndarray, n_true: np.ndarray, mask: np.ndarray, *,
     dict with ``mean_deg``, ``median_deg``, ``within_<t>_deg`` (share of pixels whose error is below
     each threshold t, e.g. ``within_11.25_deg``) and ``n``.
     """
-    ang = _angles_deg(n, n_true)
-    sel = np.asarray(mask, bool) & np.isfinite(ang)
-    vals = ang[sel]
-    out: dict[str, float] = {"n": int(vals.size)}
-    if vals.size == 0:
-        out.update(mean_deg=float("nan"), median_deg=float("nan"))
-        out.update({f"within_{t:g}_deg": float("nan") for t in thresholds_deg})
-        return out
-    out.update(mean_deg=float(vals.mean()), median_deg=float(np.median(vals)))
-    out.update({f"within_{t:g}_deg": float(np.mean(vals < t)) for t in thresholds_deg})
-    return out
+    return normal_stats(normal_errors(n, n_true), mask, thresholds_deg=thresholds_deg)
 
 
 def azimuth_accuracy(n: np.ndarray, n_true: np.ndarray, mask: np.ndarray, *,
@@ -303,14 +348,7 @@ def azimuth_accuracy(n: np.ndarray, n_true: np.ndarray, mask: np.ndarray, *,
     -------
     dict with ``accuracy`` (NaN when no pixel qualifies) and ``n``.
     """
-    nu, tu = _unit(n), _unit(n_true)
-    tilt = np.degrees(np.arccos(np.clip(np.abs(tu[..., 2]), 0.0, 1.0)))
-    with np.errstate(invalid="ignore"):
-        dot = nu[..., 0] * tu[..., 0] + nu[..., 1] * tu[..., 1]
-        inplane = np.hypot(nu[..., 0], nu[..., 1])
-    sel = np.asarray(mask, bool) & (tilt >= min_zenith_deg) & np.isfinite(dot) & (inplane > 1e-9)
-    count = int(sel.sum())
-    return {"accuracy": float(np.mean(dot[sel] > 0)) if count else float("nan"), "n": count}
+    return azimuth_stats(normal_errors(n, n_true, min_zenith_deg=min_zenith_deg), mask)
 
 
 def match_segments(labels: np.ndarray | None, segments: list[dict[str, Any]], object_id: np.ndarray,
@@ -358,7 +396,7 @@ def claimed_mask(recon: Recon) -> np.ndarray:
     return np.isin(np.asarray(recon.labels), claimed) if claimed else np.zeros(recon.z.shape, dtype=bool)
 
 
-def object_metrics(recon: Recon, truth: Truth) -> list[dict[str, Any]]:
+def object_metrics(recon: Recon, truth: Truth, *, errors: NormalErrors | None = None) -> list[dict[str, Any]]:
     """Per truth object: depth errors on its pixels, n_s (pixel-weighted over its segments) and its
     error against the object's true index (``n_s_error``) and against the index its simulated DoLP
     holds (``n_s_dolp``, ``n_s_error_dolp``; NaN without one), and the material verdict; its shape
@@ -375,6 +413,7 @@ def object_metrics(recon: Recon, truth: Truth) -> list[dict[str, Any]]:
     relief = relief_metrics(recon.z, truth.z, truth.object_id, truth.mask,
                             [int(o["id"]) for o in truth.objects])["objects"]
     claimed = claimed_mask(recon)
+    err = errors if errors is not None else _errors_of(recon, truth)
     rows = []
     for obj in truth.objects:
         k = int(obj["id"])
@@ -385,7 +424,7 @@ def object_metrics(recon: Recon, truth: Truth) -> list[dict[str, Any]]:
         row.update(normalized_depth_error=d["normalized_error"], completeness=d["completeness"],
                    rmse_mm=d["rmse_mm"], pixels=d["n_scored"])
         row.update({key: relief[k][key] for key in ("relief_error_mm", "relief_error_rel", "depth_range_mm")})
-        row.update(_shape_of_normals(recon, truth, px, claimed))
+        row.update(_shape_of_normals(err, px, claimed))
         row["dolp_median"] = as_float(obj.get("dolp_median"))
         segs = [recon.segments[i] for i in matches.get(k, [])]
         # an index the reconstruction could not fit (n_s_resolved false: it reports the assumed one)
@@ -412,24 +451,29 @@ def object_metrics(recon: Recon, truth: Truth) -> list[dict[str, Any]]:
     return rows
 
 
-def _shape_of_normals(recon: Recon, truth: Truth, px: np.ndarray, claimed: np.ndarray) -> dict[str, float]:
+def _shape_of_normals(err: NormalErrors | None, px: np.ndarray, claimed: np.ndarray) -> dict[str, float]:
     """The normal and azimuth parts of the shape metrics over the pixels ``px``: the median normal error,
     the share under 11.25 degrees, the azimuth accuracy, the share of the azimuth pixels the method
-    claims resolved (``azimuth_claimed``) and the accuracy on those (``azimuth_accuracy_claimed``)."""
+    claims resolved (``azimuth_claimed``) and the accuracy on those (``azimuth_accuracy_claimed``);
+    ``err`` None: a reconstruction without normals."""
     nan = float("nan")
-    if recon.normals is None:
+    if err is None:
         return {"normal_error_median_deg": nan, "normal_within_11.25_deg": nan, "azimuth_accuracy": nan,
                 "azimuth_claimed": 0.0, "azimuth_accuracy_claimed": nan}
-    nm = normal_metrics(recon.normals, truth.normals, px, thresholds_deg=(11.25,))
-    az = azimuth_accuracy(recon.normals, truth.normals, px)
-    az_claimed = azimuth_accuracy(recon.normals, truth.normals, px & claimed)
+    nm = normal_stats(err, px, thresholds_deg=(11.25,))
+    az = azimuth_stats(err, px)
+    az_claimed = azimuth_stats(err, px & claimed)
     return {"normal_error_median_deg": nm["median_deg"], "normal_within_11.25_deg": nm["within_11.25_deg"],
             "azimuth_accuracy": az["accuracy"],
             "azimuth_claimed": az_claimed["n"] / az["n"] if az["n"] else 0.0,
             "azimuth_accuracy_claimed": az_claimed["accuracy"]}
 
 
-def shape_metrics(recon: Recon, truth: Truth) -> dict[str, float]:
+def _errors_of(recon: Recon, truth: Truth) -> NormalErrors | None:
+    return None if recon.normals is None else normal_errors(recon.normals, truth.normals)
+
+
+def shape_metrics(recon: Recon, truth: Truth, *, errors: NormalErrors | None = None) -> dict[str, float]:
     """The headline shape metrics of a reconstruction, beside the paper's Delta z / z.
 
     Over the scored objects: the pooled relief error (:func:`relief_metrics`: level offsets removed
@@ -438,7 +482,8 @@ def shape_metrics(recon: Recon, truth: Truth) -> dict[str, float]:
     azimuth accuracy over the objects with a DoLP (median simulated DoLP at least :data:`MIN_AZIMUTH_DOLP`;
     every object where the simulation recorded none), with the share of those pixels whose azimuth the
     method claims resolved (``azimuth_claimed``; 0 = "azimuth not resolved") and the accuracy there
-    (``azimuth_accuracy_claimed``, NaN without a claim).
+    (``azimuth_accuracy_claimed``, NaN without a claim). ``errors``: the reconstruction's
+    :func:`normal_errors` if already computed.
     """
     scored = [o for o in truth.objects if o.get("score", True)]
     ids = [int(o["id"]) for o in scored]
@@ -446,8 +491,9 @@ def shape_metrics(recon: Recon, truth: Truth) -> dict[str, float]:
     rel = relief_metrics(recon.z, truth.z, truth.object_id, truth.mask, ids)
     polarized = [int(o["id"]) for o in scored if not as_float(o.get("dolp_median")) < MIN_AZIMUTH_DOLP]
     claimed = claimed_mask(recon)
-    normals = _shape_of_normals(recon, truth, px, claimed)
-    azim = _shape_of_normals(recon, truth, truth.mask & np.isin(truth.object_id, polarized), claimed)
+    err = errors if errors is not None else _errors_of(recon, truth)
+    normals = _shape_of_normals(err, px, claimed)
+    azim = _shape_of_normals(err, truth.mask & np.isin(truth.object_id, polarized), claimed)
     out = {k: rel[k] for k in ("relief_error_mm", "relief_error_rel", "depth_range_mm")}
     out.update(normal_error_median_deg=normals["normal_error_median_deg"],
                **{"normal_within_11.25_deg": normals["normal_within_11.25_deg"]})
@@ -474,12 +520,14 @@ def score_arrays(recon: Recon, truth: Truth, *, min_zenith_deg: float = MIN_AZIM
         "grid": {"recon_shape": list(shape), "truth_shape": list(truth.z.shape),
                  "resampled": shape != truth.z.shape},
         "depth": depth_metrics(recon.z, t.z, t.mask),
-        "shape": shape_metrics(recon, t),
     }
-    if recon.normals is not None:
-        out["normals"] = normal_metrics(recon.normals, t.normals, t.mask)
-        out["azimuth"] = azimuth_accuracy(recon.normals, t.normals, t.mask, min_zenith_deg=min_zenith_deg)
-    objs = object_metrics(recon, t)
+    err = (None if recon.normals is None
+           else normal_errors(recon.normals, t.normals, min_zenith_deg=min_zenith_deg))   # once per score
+    out["shape"] = shape_metrics(recon, t, errors=err)
+    if err is not None:
+        out["normals"] = normal_stats(err, t.mask)
+        out["azimuth"] = azimuth_stats(err, t.mask)
+    objs = object_metrics(recon, t, errors=err)
     out["objects"] = objs
     verdicts = [o["material_verdict"] for o in objs if o["material_verdict"] != "n/a" and o["score"]]
     out["material_accuracy"] = (float(np.mean([v == "correct" for v in verdicts])) if verdicts
