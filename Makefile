@@ -37,9 +37,14 @@ test: setup
 test-all: setup
 	$(PY) -m pytest -q
 
-# every area of benchmark/speed/ (one alone: python -m benchmark.speed.AREA, e.g. reconstruct)
+# every area of benchmark/speed/ (one alone: python -m benchmark.speed.AREA, e.g. reconstruct), then the
+# generalization suite (randomized scenes nothing was tuned on; gated on its median and 90th percentile)
+# and its second seed set (reported, never tuned on); reports in $(BENCH_OUT)/
+BENCH_OUT ?= bench_out
 bench: setup
 	$(PY) -m benchmark.speed
+	$(VENV)/bin/em3d bench --suite generalization --out $(BENCH_OUT)/generalization --jobs 2 --force
+	$(VENV)/bin/em3d bench --suite generalization-holdout --out $(BENCH_OUT)/generalization-holdout --jobs 2 --force
 
 clean:
-	rm -rf $(VENV) demo_out .pytest_cache
+	rm -rf $(VENV) demo_out bench_out .pytest_cache
