@@ -312,9 +312,9 @@ class SurfaceIndexSettings:
                                          # segment too small for the relief fit is then undetermined too. 0 = off
     ns_min_chi2: float = 0.0             # improved: n_s determined only if the relief fit's chi-square rises by
                                          # this 0.05 away, (0.05 / sigma)^2 (4 = 2 sigma; 0 = off)
-    zenith_debiased_dolp: bool = True    # improved: zeniths from the DoLP with its noise bias removed per
-                                         # segment (surface_index.debias_dolp); on since gates v6: the quick,
-                                         # paper and generalization suites improve under the suite rule
+    zenith_debiased_dolp: bool = False   # improved: zeniths from the DoLP with its noise bias removed per
+                                         # segment (surface_index.debias_dolp); off: near-frontal pixels lose
+                                         # their azimuth on the quick 512 px sphere
 
     def validate(self, where: str) -> None:
         _nonneg(self, where, "ns_max_sigma", "ns_min_chi2")

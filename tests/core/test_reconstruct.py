@@ -228,8 +228,7 @@ def test_debiased_dolp_brings_zeniths_to_the_truth(tilt_deg):
     cam = synthetic_camera((256, 256))
     sc = plane_scene(cam, z0_m=0.8, tilt_rad=np.radians(tilt_deg), n_s=1.5, rng=np.random.default_rng(5))
     on = dataclasses.replace(cam, reconstruction=cam.reconstruction.updated(zenith_debiased_dolp=True))
-    off = dataclasses.replace(cam, reconstruction=cam.reconstruction.updated(zenith_debiased_dolp=False))
-    plain = reconstruct(sc["raw"], off, method="improved")
+    plain = reconstruct(sc["raw"], cam, method="improved")
     debiased = reconstruct(sc["raw"], on, method="improved")
     inner = np.zeros(plain.maps["theta"].shape, bool)
     inner[16:-16, 16:-16] = True

@@ -267,7 +267,7 @@ def _interruptible(out: Path) -> subprocess.Popen:
     """``em3d gen``: the dataset engine on 2 Dask workers through the em3d command line, with a slow
     stand-in simulator, in its own session (process group)."""
     code = _INTERRUPTIBLE.format(here=str(Path(__file__).parent), out=str(out),
-                                 cfg={"n": 6, "seed": 4, "camera": {"window_px": [16, 12], "spp": 1}})
+                                 cfg={"n": 24, "seed": 4, "camera": {"window_px": [16, 12], "spp": 1}})
     return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, start_new_session=True)
 
@@ -291,7 +291,7 @@ def test_interrupted_and_killed_clients_leave_complete_samples_and_no_workers(tm
     proc.wait(timeout=30)
     assert session_gone(proc.pid), "Dask workers outlived the killed client"
     records = Manifest(out).records()
-    assert 1 <= len(records) < 6
+    assert 1 <= len(records) < 24
     for sid, rec in records.items():
         assert rec["status"] == "done" and folder_checksums(out / "samples" / sid) == rec["files"]
     assert not verify_dataset(out).ok                               # the rest is missing (a rerun: the tests above)
