@@ -424,7 +424,8 @@ def object_metrics(recon: Recon, truth: Truth, *, errors: NormalErrors | None = 
         row.update(normalized_depth_error=d["normalized_error"], completeness=d["completeness"],
                    rmse_mm=d["rmse_mm"], pixels=d["n_scored"])
         row.update({key: relief[k][key] for key in ("relief_error_mm", "relief_error_rel", "depth_range_mm")})
-        row.update(_shape_of_normals(err, px, claimed))
+        row.update(_normal_shape(err, px))
+        row.update(_azimuth_shape(err, px, claimed))
         row["dolp_median"] = as_float(obj.get("dolp_median"))
         segs = [recon.segments[i] for i in matches.get(k, [])]
         # an index the reconstruction could not fit (n_s_resolved false: it reports the assumed one)
@@ -451,21 +452,24 @@ def object_metrics(recon: Recon, truth: Truth, *, errors: NormalErrors | None = 
     return rows
 
 
-def _shape_of_normals(err: NormalErrors | None, px: np.ndarray, claimed: np.ndarray) -> dict[str, float]:
-    """The normal and azimuth parts of the shape metrics over the pixels ``px``: the median normal error,
-    the share under 11.25 degrees, the azimuth accuracy, the share of the azimuth pixels the method
-    claims resolved (``azimuth_claimed``) and the accuracy on those (``azimuth_accuracy_claimed``);
-    ``err`` None: a reconstruction without normals."""
-    nan = float("nan")
+def _normal_shape(err: NormalErrors | None, px: np.ndarray) -> dict[str, float]:
+    """The normal part of the shape metrics over the pixels ``px``: the median normal error and the share
+    under 11.25 degrees (NaN for ``err`` None: a reconstruction without normals)."""
     if err is None:
-        return {"normal_error_median_deg": nan, "normal_within_11.25_deg": nan, "azimuth_accuracy": nan,
-                "azimuth_claimed": 0.0, "azimuth_accuracy_claimed": nan}
+        return {"normal_error_median_deg": float("nan"), "normal_within_11.25_deg": float("nan")}
     nm = normal_stats(err, px, thresholds_deg=(11.25,))
+    return {"normal_error_median_deg": nm["median_deg"], "normal_within_11.25_deg": nm["within_11.25_deg"]}
+
+
+def _azimuth_shape(err: NormalErrors | None, px: np.ndarray, claimed: np.ndarray) -> dict[str, float]:
+    """The azimuth part of the shape metrics over the pixels ``px``: the accuracy, the share of the azimuth
+    pixels the method claims resolved (``azimuth_claimed``) and the accuracy on those
+    (``azimuth_accuracy_claimed``); no claim and NaN accuracies for ``err`` None."""
+    if err is None:
+        return {"azimuth_accuracy": float("nan"), "azimuth_claimed": 0.0, "azimuth_accuracy_claimed": float("nan")}
     az = azimuth_stats(err, px)
     az_claimed = azimuth_stats(err, px & claimed)
-    return {"normal_error_median_deg": nm["median_deg"], "normal_within_11.25_deg": nm["within_11.25_deg"],
-            "azimuth_accuracy": az["accuracy"],
-            "azimuth_claimed": az_claimed["n"] / az["n"] if az["n"] else 0.0,
+    return {"azimuth_accuracy": az["accuracy"], "azimuth_claimed": az_claimed["n"] / az["n"] if az["n"] else 0.0,
             "azimuth_accuracy_claimed": az_claimed["accuracy"]}
 
 
@@ -490,14 +494,10 @@ def shape_metrics(recon: Recon, truth: Truth, *, errors: NormalErrors | None = N
     px = truth.mask & np.isin(truth.object_id, ids)
     rel = relief_metrics(recon.z, truth.z, truth.object_id, truth.mask, ids)
     polarized = [int(o["id"]) for o in scored if not as_float(o.get("dolp_median")) < MIN_AZIMUTH_DOLP]
-    claimed = claimed_mask(recon)
     err = errors if errors is not None else _errors_of(recon, truth)
-    normals = _shape_of_normals(err, px, claimed)
-    azim = _shape_of_normals(err, truth.mask & np.isin(truth.object_id, polarized), claimed)
     out = {k: rel[k] for k in ("relief_error_mm", "relief_error_rel", "depth_range_mm")}
-    out.update(normal_error_median_deg=normals["normal_error_median_deg"],
-               **{"normal_within_11.25_deg": normals["normal_within_11.25_deg"]})
-    out.update({k: azim[k] for k in ("azimuth_accuracy", "azimuth_claimed", "azimuth_accuracy_claimed")})
+    out.update(_normal_shape(err, px))
+    out.update(_azimuth_shape(err, truth.mask & np.isin(truth.object_id, polarized), claimed_mask(recon)))
     return out
 
 
