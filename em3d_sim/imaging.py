@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.fft as sfft
 
-from em3d_sim.optics.stack import PSFStack
+from em3d_core.psf_stack import PSFStack
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,7 @@ from em3d_core.errors import InputError
 from em3d_core.io import prepare_out_dir, write_exr, write_json, write_raw_png
 from em3d_sim.imaging import layered_imaging, plan_layers
 from em3d_sim.mitsuba_scene import Window
-from em3d_sim.optics.stack import PSFStack
+from em3d_core.psf_stack import PSFStack
 from em3d_sim.render import render
 from em3d_sim.scene import Scene, load_scene
 from em3d_sim.sensor import auto_exposure, expose

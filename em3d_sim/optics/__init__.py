@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from em3d_sim.optics.stack import PSFStack
+from em3d_core.psf_stack import PSFStack
 
 __all__ = ["PSFStack", "build_psf_stack", "calibrate"]
 

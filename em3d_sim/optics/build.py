@@ -26,10 +26,10 @@ from em3d_sim.optics.doe import (OptimizationSettings, evaluate_design, optimize
                                  quantize_phase)
 from em3d_sim.optics.propagation import PupilGrid, defocus_zeta
 from em3d_sim.optics.psf import PSFSettings, polychromatic_psfs, stack_depths
-from em3d_sim.optics.stack import PSFStack
+from em3d_core.psf_stack import PSFStack
 
 CODE_VERSION = "1"
-_CODE_FILES = ("build.py", "doe.py", "lobes.py", "propagation.py", "psf.py", "stack.py")
+_CODE_FILES = ("build.py", "doe.py", "lobes.py", "propagation.py", "psf.py")
 
 
 @dataclass

@@ -27,7 +27,7 @@ import numpy as np
 
 from em3d_core.camera import Calibration, Camera
 from em3d_sim.optics.lobes import find_lobes
-from em3d_sim.optics.stack import PSFStack
+from em3d_core.psf_stack import PSFStack
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from em3d_sim.optics.stack import PSFStack
+from em3d_core.psf_stack import PSFStack
 
 DATA = Path(__file__).parent / "data"
 

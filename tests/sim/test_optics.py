@@ -14,7 +14,7 @@ from em3d_sim.optics.doe import (OptimizationSettings, fresnel_zone_phase, optim
                                  quantize_phase)
 from em3d_sim.optics.propagation import PupilGrid, fft_psf_field, fft_pupil_field
 from em3d_sim.optics.psf import PSFSettings, monochromatic_psfs, stack_depths
-from em3d_sim.optics.stack import PSFStack
+from em3d_core.psf_stack import PSFStack
 
 LAM = 800e-9
 

@@ -8,7 +8,7 @@ from click.testing import CliRunner
 
 from em3d_core.camera import load_camera, preset_camera, save_camera
 from em3d_core.cli import main
-from em3d_sim.optics.stack import PSFStack
+from em3d_core.psf_stack import PSFStack
 
 
 def test_psf_command_writes_stack_camera_report_figures(tmp_path, psf_stack):

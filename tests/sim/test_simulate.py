@@ -102,7 +102,7 @@ def test_raw_frame_reads_back_through_the_core_polarimetry(tmp_path):
     recover the diffuse sphere's AoLP = normal azimuth and its Eq. 2 DoLP (pinhole: 1-pixel PSF)."""
     from em3d_core.polarimetry import polarimetry
     from em3d_core.sfp import dolp_diffuse
-    from em3d_sim.optics.stack import PSFStack
+    from em3d_core.psf_stack import PSFStack
     from em3d_sim.scene import scene_from_dict
     from em3d_sim.simulate import simulate_scene
 
