@@ -1,0 +1,268 @@
+"""The likelihood depth cue: each window's depth by maximum likelihood against the DH PSF stack, with
+its standard deviation and a test of whether the window holds a double-helix signal at all.
+
+This is the coded-aperture depth estimator of Levin, Fergus, Durand and Freeman (SIGGRAPH 2007) and of
+Zhou, Lin and Nayar (ICCV 2009), applied to the DH stack: the texture is unknown, so each window's
+periodogram ``P(k)`` is taken as exponentially distributed about its expectation
+``lambda(k) = S(k) G_z(k) + sigma2 G_n(k)`` (:mod:`em3d_core.dh_spectra`: the autocorrelation of the PSF
+times that of the window; the texture spectrum S a nuisance), and the Whittle likelihood
+
+    -log L(z, c) = sum_k log lambda(k) + P(k) / lambda(k)
+
+is maximized over the depth (continuous, between the stack's depths) and the texture's log spectrum
+``log S = B c`` (:func:`em3d_core.dh_spectra.texture_basis`: a smooth radial profile and a directional
+term, 5 numbers by default).
+
+The texture nuisance must be constrained. A free radial profile (S = the ring mean of P / G_z) absorbs
+the radial shape of every depth's transfer and leaves only its angular structure; on a 0.55 m plane
+every window then fell at 1.475 m, a deeper spurious minimum (found by trying, issue 14). A smooth
+low-order ``log S`` cannot mimic the DH's fringes ``cos^2(pi k . d)`` (period ~1 / 33 cycles/pixel),
+and the true depth whitens ``P / G_z``.
+
+Steps, batched over windows (no per-window Python loops):
+
+1. *Coarse*: log-periodogram regression (``log P + gamma = log G_z + B c`` in least squares, each bin
+   weighted by the squared share of signal in it, from a smooth fit of the whole spectrum) at every
+   stack depth and half-way between: its residual sum of squares for all windows and depths is a few
+   matrix products (:func:`_coarse`). It sees only ``|k| <= coarse_max_freq``, where the likelihood
+   varies slowly enough from one stack depth to the next.
+2. *Refinement*: Fisher scoring of the exact Whittle likelihood (noise included, all bins) in the
+   stack position s and c, from the coarse minimum.
+3. *Uncertainty*: ``sigma_s^2 = nu [F^-1]_ss`` with F the Fisher information at the estimate (the
+   texture nuisance profiled out: the blind bound at the estimated spectrum) and ``nu`` the taper's
+   correlation of neighbouring bins (:attr:`~em3d_core.dh_spectra.WindowSpectra.dof_factor`);
+   ``sigma_z = z^2 sigma_(1/z)``.
+4. *Null test*: the same window explained without the DOE -- the smooth texture spectrum seen through
+   an in-focus lens (``lambda_0 = exp(B_0 c_0) G_focus + sigma2 G_n``, with one more radial term so that
+   any smooth blur is absorbed) -- and ``llr = (NLL_0 - NLL) / nu``, about chi-square distributed with
+   the depth's one degree of freedom (plus the search over depths) where there is no DH signal.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.fft as sfft
+
+from em3d_core.dh_spectra import WindowSpectra, texture_basis
+
+__all__ = ["LikelihoodSettings", "WindowFits", "fit_windows", "periodograms"]
+
+_EULER = 0.5772156649015329     # E[log P / lambda] = -gamma for an exponential periodogram bin
+
+
+@dataclass(frozen=True)
+class LikelihoodSettings:
+    """Numerical settings of the likelihood cue (not physics).
+
+    radial, angular : orders of the texture's log-spectrum basis (:func:`texture_basis`).
+    coarse_max_freq : highest frequency (cycles/pixel) of the coarse depth search.
+    iterations : Fisher-scoring steps of the refinement (and of the null fit).
+    coarse_iterations : Fisher-scoring steps of the texture fit at each stack depth of the coarse search.
+    max_step : largest change of the stack position per refinement step (stack depths).
+    """
+
+    radial: int = 2
+    angular: int = 1
+    coarse_max_freq: float = 0.15
+    iterations: int = 6
+    coarse_iterations: int = 5
+    max_step: float = 0.5
+
+
+@dataclass(frozen=True)
+class WindowFits:
+    """Per-window results of :func:`fit_windows`, each (N,).
+
+    position : fractional stack position s of the maximum (0 .. K - 1).
+    depth_m : depth at s (m).
+    sigma_m : standard deviation of depth_m (m), from the likelihood's curvature.
+    llr : log-likelihood ratio of "DH signal" against "no DH signal" (per effective bin: /nu).
+    nll : the Whittle negative log-likelihood at the maximum (per effective bin).
+    coarse_position : the coarse search's stack position.
+    """
+
+    position: np.ndarray
+    depth_m: np.ndarray
+    sigma_m: np.ndarray
+    llr: np.ndarray
+    nll: np.ndarray
+    coarse_position: np.ndarray
+
+
+def periodograms(patches: np.ndarray, spectra: WindowSpectra, *, workers: int = 1) -> np.ndarray:
+    """(N, M) float32 ``|FFT(w (x - mean))|^2`` of each patch (N, n, n) at the model's bins."""
+    from scipy.ndimage import convolve
+
+    x = np.asarray(patches, dtype=np.float32)
+    # prewhitened: the Laplacian's valid part (n - 2 samples; the model's lags see the same kernel)
+    x = (x[:, :-2, 1:-1] + x[:, 2:, 1:-1] + x[:, 1:-1, :-2] + x[:, 1:-1, 2:] - 4 * x[:, 1:-1, 1:-1])
+    x *= spectra.taper.astype(np.float32)
+    f = sfft.rfft2(x, workers=workers, overwrite_x=True).reshape(x.shape[0], -1)[:, spectra.bins]
+    p = np.square(f.real)
+    p += np.square(f.imag)
+    return p
+
+
+def _basis(spectra: WindowSpectra, settings: LikelihoodSettings, extra_radial: int = 0) -> np.ndarray:
+    return texture_basis(spectra.kv, spectra.ku, radial=settings.radial + extra_radial,
+                         angular=settings.angular).astype(np.float32)
+
+
+def _smooth_fit(logp: np.ndarray, base: np.ndarray, b: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
+    """Weighted least squares ``logp - base ~ b c`` per window: c (N, p)."""
+    r = logp - base
+    if w is None:
+        c, *_ = np.linalg.lstsq(b.astype(np.float64), r.T.astype(np.float64), rcond=None)
+        return c.T
+    a = np.einsum("nm,mi,mj->nij", w, b, b, dtype=np.float64, optimize=True)
+    rhs = (w * r) @ b
+    return np.linalg.solve(a + 1e-9 * np.eye(b.shape[1]), rhs.astype(np.float64)[..., None])[..., 0]
+
+
+def _coarse(logp: np.ndarray, w: np.ndarray, logg: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted log-periodogram regression at every candidate transfer: (best index (N,), c (N, p)).
+
+    ``logp`` (N, M), ``w`` (N, M) weights, ``logg`` (J, M) candidate log transfers, ``b`` (M, p).
+    RSS_j = sum w (l - g_j)^2 - b_j' A^-1 b_j with A = B' W B, b_j = B' W (l - g_j): matrix products only.
+    """
+    wl = w * logp
+    s_ll = np.einsum("nm,nm->n", wl, logp, dtype=np.float64)
+    s_lg = wl @ logg.T                                           # (N, J)
+    s_gg = w @ (logg * logg).T                                    # (N, J)
+    p = b.shape[1]
+    a = (w @ (b[:, :, None] * b[:, None, :]).reshape(-1, p * p)).reshape(-1, p, p).astype(np.float64)
+    a += 1e-6 * np.eye(p) * np.trace(a, axis1=1, axis2=2)[:, None, None] / p
+    bw_l = wl @ b                                                # (N, p)
+    bw_g = np.stack([(w * b[:, i]) @ logg.T for i in range(p)], axis=1)   # (N, p, J)
+    rhs = (bw_l[:, :, None] - bw_g).astype(np.float64)
+    sol = np.linalg.solve(a, rhs)                                # (N, p, J)
+    rss = s_ll[:, None] - 2 * s_lg + s_gg - np.einsum("npj,npj->nj", rhs, sol)
+    j = np.argmin(rss, axis=1)
+    return j, sol[np.arange(j.size), :, j]
+
+
+def _scoring(p: np.ndarray, noise: np.ndarray, b: np.ndarray, c: np.ndarray, g_fn, s: np.ndarray | None,
+             iterations: int, max_step: float, s_max: float) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]:
+    """Damped Fisher scoring (Levenberg-Marquardt, per window) of the Whittle likelihood of
+    ``lambda = exp(b c) G(s) + noise``: a step is kept only where it lowers the window's NLL.
+
+    ``g_fn(s)`` gives (G, dG/ds) (N, M); ``s`` None fits c alone with G = g_fn(None)[0]. Returns
+    (s, c, nll (N,), F (N, q, q)) at the best point found."""
+    pp = b.shape[1]
+    n_win = p.shape[0]
+    theta = c.astype(np.float64) if s is None else np.concatenate([s[:, None], c], axis=1).astype(np.float64)
+    q = theta.shape[1]
+    mu = np.full(n_win, 1e-3)
+    best = None
+    for it in range(iterations + 1):
+        s_cur = None if s is None else theta[:, 0]
+        c_cur = theta if s is None else theta[:, 1:]
+        g, dg = g_fn(s_cur)
+        tex = np.exp(np.clip(c_cur.astype(np.float32) @ b.T, -60, 60))   # (N, M)
+        sig = tex * g
+        lam = sig + noise
+        inv = 1.0 / lam
+        nll = np.sum(np.log(lam) + p * inv, axis=1, dtype=np.float64)
+        dc = sig * inv                                               # d log lambda / d c_i = b_i * dc
+        cols = [b[None, :, i] * dc for i in range(pp)]
+        if s is not None:
+            cols = [tex * dg * inv] + cols
+        d = np.stack(cols, axis=1)                                   # (N, q, M)
+        f = np.einsum("nqm,nrm->nqr", d, d, dtype=np.float64, optimize=True)
+        u = np.einsum("nqm,nm->nq", d, p * inv - 1.0, dtype=np.float64)
+        nll = np.where(np.isfinite(nll), nll, np.inf)
+        if best is None:
+            best = [theta.copy(), nll, f, u]
+        else:
+            better = nll < best[1]
+            for slot, val in zip(best, (theta, nll, f, u)):
+                slot[better] = val[better]
+            mu = np.where(better, mu / 3.0, mu * 4.0)
+        if it == iterations:
+            break
+        bf, bu = best[2], best[3]
+        diag = np.einsum("nii->ni", bf)
+        f_reg = bf + (mu[:, None] * diag + 1e-12 * diag.max(axis=1, keepdims=True))[:, :, None] * np.eye(q)
+        step = np.linalg.solve(f_reg, bu[..., None])[..., 0]
+        step = np.where(np.isfinite(step), step, 0.0)
+        if s is not None:
+            step[:, 0] = np.clip(step[:, 0], -max_step, max_step)
+            step[:, 1:] = np.clip(step[:, 1:], -20.0, 20.0)
+        else:
+            step = np.clip(step, -20.0, 20.0)
+        theta = best[0] + step
+        if s is not None:
+            theta[:, 0] = np.clip(theta[:, 0], 0.0, s_max)
+    th = best[0]
+    if s is None:
+        return None, th, best[1], best[2]
+    return th[:, 0], th[:, 1:], best[1], best[2]
+
+
+def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarray,
+                settings: LikelihoodSettings = LikelihoodSettings(), *, workers: int = 1) -> WindowFits:
+    """Maximum-likelihood depth, its sigma and the null test of each window (see the module notes).
+
+    Parameters
+    ----------
+    patches : (N, n, n) windows of the sliding-sum intensity (counts above dark), n = spectra.window_px.
+    spectra : the stack's :class:`WindowSpectra` for this window size.
+    noise_var : (N,) variance (counts^2) of one raw pixel's noise in each window (shot at the window's
+        mean level, read noise, quantization).
+    """
+    n_win = patches.shape[0]
+    if n_win == 0:
+        e = np.zeros(0)
+        return WindowFits(e, e, e, e, e, e)
+    p = periodograms(patches, spectra, workers=workers)
+    noise = (np.asarray(noise_var, dtype=np.float32)[:, None] * spectra.g_noise[None, :])
+    logp = np.log(np.maximum(p, 1e-30)) + np.float32(_EULER)
+    b = _basis(spectra, settings)
+    b0 = _basis(spectra, settings, extra_radial=1)
+    log_focus = np.log(spectra.g_focus)
+    # a smooth fit of the whole spectrum (signal + noise) gives each bin's share of signal
+    c_all = _smooth_fit(logp, np.zeros_like(log_focus), b0)
+    smooth = np.exp(np.clip(c_all.astype(np.float32) @ b0.T, -80, 80))
+    share = np.clip(1.0 - noise / smooth, 0.0, 1.0)
+    w = share * share
+    # 1. coarse search: the Whittle likelihood profiled over the texture at every stack depth, at low
+    #    frequencies (where it changes slowly from one stack depth to the next)
+    k = spectra.n_depths
+    low = np.hypot(spectra.kv, spectra.ku) <= settings.coarse_max_freq
+    pinv = np.linalg.pinv(b[low].astype(np.float64)).astype(np.float32)          # (p, M_low)
+    c_base = logp[:, low] @ pinv.T
+    log_g = np.log(np.maximum(spectra.g_self[:, low], 1e-30))
+    nll_nodes = np.empty((n_win, k))
+    c_nodes = np.empty((n_win, k, b.shape[1]))
+    for j in range(k):
+        # start: log-periodogram regression at this depth; then the likelihood itself
+        g_j = np.broadcast_to(spectra.g_self[j][low][None, :], (n_win, int(low.sum())))
+        c_start = c_base - (log_g[j] @ pinv.T)[None, :]
+        _, c_nodes[:, j], nll_nodes[:, j], _ = _scoring(p[:, low], noise[:, low], b[low], c_start,
+                                                        lambda _s: (g_j, None), None, settings.coarse_iterations,
+                                                        0.0, 0.0)
+    j = np.argmin(nll_nodes, axis=1)
+    s0 = j.astype(np.float64)
+    # the texture at the chosen depth over all bins (the low bins' fit does not extrapolate), then both
+    g_0 = spectra.g_self[j]
+    c_start = _smooth_fit(logp, np.log(np.maximum(g_0, 1e-30)), b)
+    _, c_coarse, _, _ = _scoring(p, noise, b, c_start, lambda _s: (g_0, None), None, settings.coarse_iterations,
+                                 0.0, 0.0)
+    # 2. refinement: Whittle likelihood, all bins, noise included
+    s_max = float(k - 1)
+    s, c, nll, f = _scoring(p, noise, b, c_coarse, lambda s_: spectra.transfer(s_), s0,
+                            settings.iterations, settings.max_step, s_max)
+    # 3. sigma of the stack position, the texture profiled out, bins' correlation by the taper
+    nu = spectra.dof_factor
+    with np.errstate(invalid="ignore"):
+        cov = np.linalg.inv(f + 1e-12 * np.eye(f.shape[1]) * np.trace(f, axis1=1, axis2=2)[:, None, None])
+    sigma_s = np.sqrt(np.maximum(nu * cov[:, 0, 0], 0.0))
+    z = spectra.depth_of(s)
+    sigma_z = z * z * spectra.inv_step * sigma_s
+    # 4. null test: no DOE, a smooth texture through an in-focus lens
+    g_focus = np.broadcast_to(spectra.g_focus[None, :], p.shape)
+    c0 = _smooth_fit(logp, log_focus[None, :], b0, w)
+    _, _, nll0, _ = _scoring(p, noise, b0, c0, lambda _s: (g_focus, None), None, settings.iterations, 0.0, 0.0)
+    return WindowFits(position=s, depth_m=z, sigma_m=sigma_z, llr=(nll0 - nll) / nu, nll=nll / nu,
+                      coarse_position=s0)
