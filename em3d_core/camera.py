@@ -191,6 +191,8 @@ class Calibration:
     model: str = "a_minus_b_over_z"
     residual_rms_rad: float = 0.0
     estimator: str = "lobe_centroid"     # what measured angles_rad: "lobe_centroid" or "cepstrum"
+    psf_stack: str = ""                  # the PSF stack file (psf_stack.npz of `em3d psf` or `em3d psf import`)
+                                         # that the likelihood cue fits; relative to the camera file
 
     def validate(self, where: str) -> None:
         _positive(self, where, "lobe_separation_px")
@@ -244,6 +246,11 @@ class CueSettings:
     cue_level_pooled: bool = False       # improved: each segment's absolute level from a second cue whose
                                          # windows' power spectra are pooled with their 3x3 neighbours'
     cue_sigma_rel: float = 0.005         # relative noise of one raw cue window (outlier floor, joint prior)
+    estimator: str = "cepstrum"          # improved: "likelihood" fits every window against the camera's PSF
+                                         # stack ([calibration].psf_stack; em3d_core.likelihood_cue), with
+                                         # a sigma and a null test; "cepstrum": the paper's estimator
+    llr_threshold: float = 6.0           # likelihood: null-test log-likelihood ratio a window must exceed
+    likelihood_taper: float = 0.25       # likelihood: Tukey fraction of the window taper (0: none, 1: Hann)
 
     def validate(self, where: str) -> None:
         _nonneg(self, where, "confidence_threshold", "min_texture_snr")
@@ -253,6 +260,10 @@ class CueSettings:
             raise InputError("must exceed ring_min_factor", field=f"{where}.ring_max_factor")
         if self.confidence_threshold >= 1:
             raise InputError("must be below 1", field=f"{where}.confidence_threshold")
+        if self.estimator not in ("cepstrum", "likelihood"):
+            raise InputError(f"must be 'cepstrum' or 'likelihood', got {self.estimator!r}", field=f"{where}.estimator")
+        if not 0 <= self.likelihood_taper <= 1:
+            raise InputError("must be in [0, 1]", field=f"{where}.likelihood_taper")
         if not 0 <= self.cue_rescue_floor < self.confidence_threshold:
             raise InputError("must be in [0, confidence_threshold)", field=f"{where}.cue_rescue_floor")
 
@@ -516,6 +527,11 @@ def camera_from_dict(data: dict[str, Any], *, path: str | Path | None = None) ->
         if exc.path is None and path is not None:
             raise InputError(exc.detail, path=path, field=exc.field) from None
         raise
+    cal = cam.calibration
+    if path is not None and cal is not None and cal.psf_stack and not Path(cal.psf_stack).is_absolute():
+        # a relative PSF stack lives beside the camera file
+        cam = dataclasses.replace(cam, calibration=dataclasses.replace(
+            cal, psf_stack=str((Path(path).parent / cal.psf_stack).resolve())))
     return cam
 
 

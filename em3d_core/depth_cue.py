@@ -49,6 +49,11 @@ class DepthCue:
     threshold : the confidence threshold applied.
     pooled : whether each window's power spectrum was averaged with its neighbours' before the
         cepstrum (:func:`em3d_core.cepstrum.pool_neighbours`).
+    estimator : "cepstrum" (this module) or "likelihood" (:mod:`em3d_core.likelihood_cue`).
+    sigma_m : (gv, gu) standard deviation of raw_depth_m (m), from the likelihood's curvature; None
+        for the cepstrum, which has none.
+    llr : (gv, gu) log-likelihood ratio of "DH signal" against "no DH signal" (the null test); None
+        for the cepstrum.
     """
 
     depth_m: np.ndarray
@@ -63,6 +68,9 @@ class DepthCue:
     stride_px: int
     threshold: float
     pooled: bool = False
+    estimator: str = "cepstrum"
+    sigma_m: np.ndarray | None = None
+    llr: np.ndarray | None = None
 
     @property
     def valid(self) -> np.ndarray:

@@ -62,7 +62,7 @@ class LikelihoodSettings:
     max_step : largest change of the stack position per refinement step (stack depths).
     """
 
-    radial: int = 2
+    radial: int = 1
     angular: int = 1
     coarse_max_freq: float = 0.15
     iterations: int = 6
@@ -104,9 +104,17 @@ def periodograms(patches: np.ndarray, spectra: WindowSpectra, *, workers: int = 
     return p
 
 
-def _basis(spectra: WindowSpectra, settings: LikelihoodSettings, extra_radial: int = 0) -> np.ndarray:
-    return texture_basis(spectra.kv, spectra.ku, radial=settings.radial + extra_radial,
-                         angular=settings.angular).astype(np.float32)
+def _basis(spectra: WindowSpectra, settings: LikelihoodSettings) -> np.ndarray:
+    return texture_basis(spectra.kv, spectra.ku, radial=settings.radial, angular=settings.angular).astype(np.float32)
+
+
+def _falling(settings: LikelihoodSettings) -> np.ndarray:
+    """Upper bounds of the texture coefficients: every radial term but the level falls with |k| (a
+    texture's spectrum does not rise toward high frequencies; without this bound a texture that rises
+    there undoes the DH's falling transfer, and a sharp image without DH blur fits some depth)."""
+    top = np.full(settings.radial + 2 + 2 * settings.angular, np.inf)
+    top[1:settings.radial + 2] = 0.0
+    return top
 
 
 def _smooth_fit(logp: np.ndarray, base: np.ndarray, b: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
@@ -143,12 +151,14 @@ def _coarse(logp: np.ndarray, w: np.ndarray, logg: np.ndarray, b: np.ndarray) ->
 
 
 def _scoring(p: np.ndarray, noise: np.ndarray, b: np.ndarray, c: np.ndarray, g_fn, s: np.ndarray | None,
-             iterations: int, max_step: float, s_max: float) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]:
+             iterations: int, max_step: float, s_max: float, c_max: np.ndarray
+             ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]:
     """Damped Fisher scoring (Levenberg-Marquardt, per window) of the Whittle likelihood of
     ``lambda = exp(b c) G(s) + noise``: a step is kept only where it lowers the window's NLL.
 
-    ``g_fn(s)`` gives (G, dG/ds) (N, M); ``s`` None fits c alone with G = g_fn(None)[0]. Returns
-    (s, c, nll (N,), F (N, q, q)) at the best point found."""
+    ``g_fn(s)`` gives (G, dG/ds) (N, M); ``s`` None fits c alone with G = g_fn(None)[0]; ``c_max``
+    (p,) upper bounds of c (the projection of each step onto them). Returns (s, c, nll (N,), F (N, q, q))
+    at the best point found."""
     pp = b.shape[1]
     n_win = p.shape[0]
     theta = c.astype(np.float64) if s is None else np.concatenate([s[:, None], c], axis=1).astype(np.float64)
@@ -194,6 +204,7 @@ def _scoring(p: np.ndarray, noise: np.ndarray, b: np.ndarray, c: np.ndarray, g_f
         theta = best[0] + step
         if s is not None:
             theta[:, 0] = np.clip(theta[:, 0], 0.0, s_max)
+        theta[:, q - pp:] = np.minimum(theta[:, q - pp:], c_max)
     th = best[0]
     if s is None:
         return None, th, best[1], best[2]
@@ -217,42 +228,39 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
         return WindowFits(e, e, e, e, e, e)
     p = periodograms(patches, spectra, workers=workers)
     noise = (np.asarray(noise_var, dtype=np.float32)[:, None] * spectra.g_noise[None, :])
-    logp = np.log(np.maximum(p, 1e-30)) + np.float32(_EULER)
+    # starts from the log of the noise-subtracted periodogram (a textureless window starts textureless)
+    logs = np.log(np.maximum(p - noise, np.float32(0.1) * noise) + np.float32(1e-30))
+    w = np.square(np.clip(1.0 - noise / np.maximum(p, 1e-30), 0.0, 1.0))      # each bin's share of signal, squared
     b = _basis(spectra, settings)
-    b0 = _basis(spectra, settings, extra_radial=1)
-    log_focus = np.log(spectra.g_focus)
-    # a smooth fit of the whole spectrum (signal + noise) gives each bin's share of signal
-    c_all = _smooth_fit(logp, np.zeros_like(log_focus), b0)
-    smooth = np.exp(np.clip(c_all.astype(np.float32) @ b0.T, -80, 80))
-    share = np.clip(1.0 - noise / smooth, 0.0, 1.0)
-    w = share * share
+    c_max = _falling(settings)
     # 1. coarse search: the Whittle likelihood profiled over the texture at every stack depth, at low
     #    frequencies (where it changes slowly from one stack depth to the next)
     k = spectra.n_depths
     low = np.hypot(spectra.kv, spectra.ku) <= settings.coarse_max_freq
-    pinv = np.linalg.pinv(b[low].astype(np.float64)).astype(np.float32)          # (p, M_low)
-    c_base = logp[:, low] @ pinv.T
+    bl, wl = b[low], w[:, low]
+    # weighted log-spectrum regression at each depth: A = B' W B per window (the same at every depth)
+    a_inv = np.linalg.inv(np.einsum("nm,mi,mj->nij", wl, bl, bl, dtype=np.float64, optimize=True)
+                          + 1e-9 * np.eye(bl.shape[1]))
+    rhs_base = (wl * logs[:, low]) @ bl
     log_g = np.log(np.maximum(spectra.g_self[:, low], 1e-30))
     nll_nodes = np.empty((n_win, k))
-    c_nodes = np.empty((n_win, k, b.shape[1]))
     for j in range(k):
-        # start: log-periodogram regression at this depth; then the likelihood itself
         g_j = np.broadcast_to(spectra.g_self[j][low][None, :], (n_win, int(low.sum())))
-        c_start = c_base - (log_g[j] @ pinv.T)[None, :]
-        _, c_nodes[:, j], nll_nodes[:, j], _ = _scoring(p[:, low], noise[:, low], b[low], c_start,
-                                                        lambda _s: (g_j, None), None, settings.coarse_iterations,
-                                                        0.0, 0.0)
+        rhs = (rhs_base - wl @ (bl * log_g[j][:, None])).astype(np.float64)
+        c_start = np.minimum(np.einsum("nij,nj->ni", a_inv, rhs), c_max)
+        _, _, nll_nodes[:, j], _ = _scoring(p[:, low], noise[:, low], bl, c_start, lambda _s: (g_j, None),
+                                            None, settings.coarse_iterations, 0.0, 0.0, c_max)
     j = np.argmin(nll_nodes, axis=1)
     s0 = j.astype(np.float64)
     # the texture at the chosen depth over all bins (the low bins' fit does not extrapolate), then both
     g_0 = spectra.g_self[j]
-    c_start = _smooth_fit(logp, np.log(np.maximum(g_0, 1e-30)), b)
+    c_start = np.minimum(_smooth_fit(logs, np.log(np.maximum(g_0, 1e-30)), b, w), c_max)
     _, c_coarse, _, _ = _scoring(p, noise, b, c_start, lambda _s: (g_0, None), None, settings.coarse_iterations,
-                                 0.0, 0.0)
+                                 0.0, 0.0, c_max)
     # 2. refinement: Whittle likelihood, all bins, noise included
     s_max = float(k - 1)
     s, c, nll, f = _scoring(p, noise, b, c_coarse, lambda s_: spectra.transfer(s_), s0,
-                            settings.iterations, settings.max_step, s_max)
+                            settings.iterations, settings.max_step, s_max, c_max)
     # 3. sigma of the stack position, the texture profiled out, bins' correlation by the taper
     nu = spectra.dof_factor
     with np.errstate(invalid="ignore"):
@@ -262,7 +270,7 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     sigma_z = z * z * spectra.inv_step * sigma_s
     # 4. null test: no DOE, a smooth texture through an in-focus lens
     g_focus = np.broadcast_to(spectra.g_focus[None, :], p.shape)
-    c0 = _smooth_fit(logp, log_focus[None, :], b0, w)
-    _, _, nll0, _ = _scoring(p, noise, b0, c0, lambda _s: (g_focus, None), None, settings.iterations, 0.0, 0.0)
+    c0 = np.minimum(_smooth_fit(logs, np.log(spectra.g_focus)[None, :], b, w), c_max)
+    _, _, nll0, _ = _scoring(p, noise, b, c0, lambda _s: (g_focus, None), None, settings.iterations, 0.0, 0.0, c_max)
     return WindowFits(position=s, depth_m=z, sigma_m=sigma_z, llr=(nll0 - nll) / nu, nll=nll / nu,
                       coarse_position=s0)

@@ -1,10 +1,15 @@
 """The PSF stack: depth-dependent DH kernels on a depth grid uniform in 1/z, and its file format."""
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from em3d_core.camera import Camera
 
 
 @dataclass(frozen=True)
@@ -75,3 +80,41 @@ class PSFStack:
         with np.load(path) as z:
             return cls(depths_m=z["depths_m"], psf=z["psf"], pixel_pitch_m=float(z["pixel_pitch_m"]),
                        wavelengths_m=z["wavelengths_m"], key=str(z["key"]) if "key" in z.files else "")
+
+
+def camera_psf_stack(camera: "Camera") -> PSFStack | None:
+    """The PSF stack that ``camera``'s ``[calibration].psf_stack`` names (None when it names none).
+
+    Raises :class:`~em3d_core.errors.InputError` (field ``calibration.psf_stack``) for a missing or
+    unreadable file, a stack sampled at another pixel pitch than the sensor's, or one whose depths
+    do not span the calibration's range.
+    """
+    from em3d_core.errors import InputError
+
+    cal = camera.calibration
+    if cal is None or not cal.psf_stack:
+        return None
+    path = Path(cal.psf_stack)
+    if not path.is_file():
+        raise InputError("the PSF stack file does not exist", path=path, field="calibration.psf_stack")
+    try:
+        stack = _load_cached(str(path.resolve()), path.stat().st_mtime_ns)
+    except (OSError, ValueError, KeyError) as exc:
+        raise InputError(f"not a PSF stack (psf_stack.npz with depths_m, psf, pixel_pitch_m): {exc}",
+                         path=path, field="calibration.psf_stack") from None
+    pitch = camera.sensor.pixel_pitch_m
+    if abs(stack.pixel_pitch_m - pitch) > 1e-3 * pitch:
+        raise InputError(f"sampled at {stack.pixel_pitch_m} m pixels, the sensor's are {pitch} m", path=path,
+                         field="calibration.psf_stack")
+    z = np.asarray(stack.depths_m)
+    if z.ndim != 1 or z.size < 2 or np.any(np.diff(z) <= 0) or stack.psf.shape[0] != z.size:
+        raise InputError("depths_m must increase, one kernel per depth", path=path, field="calibration.psf_stack")
+    if z[0] > cal.z_min_m * (1 + 1e-6) or z[-1] < cal.z_max_m * (1 - 1e-6):
+        raise InputError(f"spans {z[0]:.3f}-{z[-1]:.3f} m, the calibration {cal.z_min_m:.3f}-{cal.z_max_m:.3f} m",
+                         path=path, field="calibration.psf_stack")
+    return stack
+
+
+@functools.lru_cache(maxsize=4)
+def _load_cached(path: str, mtime_ns: int) -> PSFStack:
+    return PSFStack.load(path)

@@ -1,0 +1,100 @@
+"""The likelihood depth cue on a frame: every window of the sliding-sum intensity fitted against the
+camera's PSF stack (:func:`em3d_core.dh_likelihood.fit_windows`), with its sigma and null test, on
+the same window grid as the cepstrum cue (:mod:`em3d_core.depth_cue`).
+
+A window is valid (has a depth) when its null test passes (``llr > CueSettings.llr_threshold``: the
+DH pair is there) and its depth lies inside the stack's range, away from the stack's two end depths
+(where the estimate is clamped). A frame without any valid window has no DH signal:
+:func:`require_dh_signal` says so.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from em3d_core.camera import Camera, CueSettings
+from em3d_core.cue_bound import raw_noise_var
+from em3d_core.depth_cue import DepthCue, texture_snr_grid, window_starts
+from em3d_core.dh_likelihood import LikelihoodSettings, fit_windows
+from em3d_core.dh_spectra import window_spectra
+from em3d_core.errors import InputError
+from em3d_core.psf_stack import PSFStack
+from em3d_core.runtime import map_parallel
+
+__all__ = ["likelihood_depth", "require_dh_signal", "NO_DH_SIGNAL"]
+
+_CHUNK = 128  # windows per batch (bounds memory: 128 x 5 x 4.3k float32 per Fisher stack)
+
+NO_DH_SIGNAL = ("no double-helix signal in this frame (every depth-cue window fails the null test): "
+                "is the camera file's PSF stack right, and does the frame come through the DH lens?")
+
+
+def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, offset_px: float = 0.5,
+                     counts_8bit: bool = False, settings: CueSettings | None = None,
+                     workers: int | None = None) -> DepthCue:
+    """Per-window maximum-likelihood depth of ``intensity`` against ``stack`` (see the module notes).
+
+    Parameters
+    ----------
+    intensity : (h, w) polarization-free intensity at sensor resolution (counts above dark), e.g.
+        :func:`em3d_core.depth_cue.s0_sliding_sum`.
+    camera : the sensor's noise model and ``reconstruction.cue`` (window, stride, threshold, taper).
+    stack : the PSF stack the camera file names (its pixel pitch must be the sensor's).
+    offset_px : position of ``intensity[0, 0]`` in frame pixels (0.5 for the sliding 2 x 2 sum).
+    counts_8bit : the frame is an 8-bit frame of a deeper sensor (noise model in 8-bit counts).
+
+    Returns
+    -------
+    DepthCue with ``estimator="likelihood"``, ``sigma_m`` and ``llr``; ``confidence`` is
+    ``llr / (llr + llr_threshold)`` clipped to [0, 1] (0.5 at the threshold).
+    """
+    cfg = settings or camera.reconstruction.cue
+    sensor = camera.sensor
+    if abs(stack.pixel_pitch_m - sensor.pixel_pitch_m) > 1e-3 * sensor.pixel_pitch_m:
+        raise InputError(f"the PSF stack is sampled at {stack.pixel_pitch_m} m pixels, the sensor has "
+                         f"{sensor.pixel_pitch_m} m", field="calibration.psf_stack")
+    img = np.asarray(intensity, dtype=np.float32)
+    win, stride = int(cfg.window_px), int(cfg.stride_px)
+    sv, su = window_starts(img.shape[0], win, stride), window_starts(img.shape[1], win, stride)
+    gv, gu = sv.size, su.size
+    spectra = window_spectra(stack, win, taper_alpha=cfg.likelihood_taper)
+    gain = sensor.gain_e_per_count * (sensor.max_count / 255.0 if counts_8bit else 1.0)
+    n = gv * gu
+    fields = ("position", "depth_m", "sigma_m", "llr")
+    out = {f: np.full(n, np.nan) for f in fields}
+    if n:
+        view = np.lib.stride_tricks.sliding_window_view(img, (win, win))
+        vv, uu = np.meshgrid(sv, su, indexing="ij")
+        vv, uu = vv.ravel(), uu.ravel()
+
+        def chunk(a: int) -> None:
+            b = min(n, a + _CHUNK)
+            patches = view[vv[a:b], uu[a:b]]
+            mean_raw = patches.mean(axis=(1, 2), dtype=np.float64) / 4.0
+            fit = fit_windows(patches, spectra, raw_noise_var(mean_raw, gain, sensor.read_noise_e),
+                              LikelihoodSettings())
+            for f in fields:
+                out[f][a:b] = getattr(fit, f)
+
+        map_parallel(chunk, range(0, n, _CHUNK), threads=None if workers is None or workers < 0 else workers)
+    pos = out["position"].reshape(gv, gu)
+    raw = out["depth_m"].reshape(gv, gu)
+    llr = out["llr"].reshape(gv, gu)
+    sigma = out["sigma_m"].reshape(gv, gu)
+    inside = (pos > 0.5) & (pos < spectra.n_depths - 1.5)           # not clamped at the stack's ends
+    ok = inside & (llr > cfg.llr_threshold) & np.isfinite(sigma)
+    snr = texture_snr_grid(img, sv, su, win, gain_e_per_count=gain, read_noise_e=sensor.read_noise_e) if n \
+        else np.zeros((gv, gu))
+    conf = np.clip(np.where(llr > 0, llr / (llr + cfg.llr_threshold), 0.0), 0.0, 1.0)
+    centre = (win - 1) / 2 + offset_px
+    nan = np.full((gv, gu), np.nan)
+    return DepthCue(depth_m=np.where(ok, raw, np.nan), raw_depth_m=np.where(inside, raw, np.nan),
+                    confidence=np.nan_to_num(conf), texture_snr=snr, angle_rad=nan, separation_px=nan,
+                    centres_v=sv + centre, centres_u=su + centre, window_px=win, stride_px=stride,
+                    threshold=float(cfg.llr_threshold), estimator="likelihood",
+                    sigma_m=np.where(inside, sigma, np.nan), llr=llr)
+
+
+def require_dh_signal(cue: DepthCue) -> None:
+    """Raise :class:`InputError` (:data:`NO_DH_SIGNAL`) when no window of a likelihood cue is valid."""
+    if cue.estimator == "likelihood" and cue.depth_m.size and not np.any(cue.valid):
+        raise InputError(NO_DH_SIGNAL, field="frame")
