@@ -27,6 +27,7 @@ import numpy as np
 
 from em3d_core.camera import Calibration, Camera
 from em3d_sim.optics.lobes import find_lobes
+from em3d_core.psf_import import unwrap_axis_angles  # noqa: F401  (re-exported: one helper, in the core)
 from em3d_core.psf_stack import PSFStack
 
 
@@ -42,11 +43,6 @@ class RotationTable:
     depths_m: np.ndarray
     angles_rad: np.ndarray
     separation_px: np.ndarray
-
-
-def unwrap_axis_angles(angles_rad: np.ndarray) -> np.ndarray:
-    """Unwrap angles known modulo pi (axis angles) into a continuous sequence starting in [0, pi)."""
-    return np.unwrap(2.0 * np.asarray(angles_rad, dtype=float)) / 2.0
 
 
 def centroid_table(kernels: np.ndarray, depths_m: np.ndarray, *, min_radius_px: float = 0.0) -> RotationTable:
