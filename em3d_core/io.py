@@ -280,3 +280,86 @@ def read_exr_attributes(path: str | Path) -> dict[str, Any]:
 
     with OpenEXR.File(str(path)) as f:
         return dict(f.header())
+
+
+# ------------------------------------------------------------------------------- point-source frames
+#: a distance in a file name: a number and its unit, not followed by a letter (``z_0.650m``, ``650mm``)
+_DISTANCE_RE = r"(?<![0-9.])([0-9]+(?:\.[0-9]+)?|\.[0-9]+)\s*(mm|cm|m)(?![a-z])"
+_UNIT_M = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
+
+
+def distance_from_name(name: str) -> float | None:
+    """The distance (m) written in a file name (``z_0.650m.png``, ``650mm.png``, ``65cm.png``), or None
+    when the name holds no distance or more than one."""
+    import re
+
+    found = re.findall(_DISTANCE_RE, Path(name).stem, flags=re.IGNORECASE)
+    if len(found) != 1:
+        return None
+    value, unit = found[0]
+    return float(value) * _UNIT_M[unit.lower()]
+
+
+def psf_frame_distances(folder: str | Path) -> list[tuple[Path, float]]:
+    """The point-source frames of ``folder`` and their distances (m): one PNG per distance.
+
+    The distances come from a CSV in the folder (the only ``*.csv``; header ``file,depth_m``) when there
+    is one, else from each file name (:func:`distance_from_name`).
+
+    Raises
+    ------
+    InputError
+        No such folder, no PNG in it, more than one CSV, a CSV without the columns or with a bad row
+        (unknown file, not a positive number), a PNG the CSV does not list, a name without a distance.
+    """
+    import csv
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError("no such folder", path=folder)
+    pngs = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".png" and p.is_file())
+    if not pngs:
+        raise InputError("holds no PNG frames (one point-source frame per distance)", path=folder)
+    csvs = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".csv" and p.is_file())
+    if len(csvs) > 1:
+        raise InputError(f"holds {len(csvs)} CSV files ({', '.join(p.name for p in csvs)}); keep the one "
+                         "with columns file,depth_m", path=folder)
+    if not csvs:
+        out = []
+        for p in pngs:
+            z = distance_from_name(p.name)
+            if z is None:
+                raise InputError("no distance in the file name (e.g. z_0.650m.png or 650mm.png) and no CSV "
+                                 "(file,depth_m) in the folder", path=p)
+            out.append((p, z))
+        return out
+    table = csvs[0]
+    try:
+        text = table.read_bytes().decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InputError(not_utf8(exc), path=table) from None
+    rows = list(csv.DictReader(text.splitlines()))
+    fields = {(k or "").strip() for k in (rows[0].keys() if rows else [])}
+    if not {"file", "depth_m"} <= fields:
+        raise InputError("needs the columns file,depth_m", path=table, field="header")
+    depths: dict[str, float] = {}
+    for line, row in enumerate(rows, start=2):
+        row = {(k or "").strip(): (v or "").strip() for k, v in row.items()}
+        name = row["file"]
+        if not (folder / name).is_file():
+            raise InputError(f"no such file {name!r} in {folder}", path=table, field=f"line {line}: file")
+        try:
+            z = float(row["depth_m"])
+        except ValueError:
+            z = float("nan")
+        if not (np.isfinite(z) and z > 0):
+            raise InputError(f"depth_m must be a positive number of metres, got {row['depth_m']!r}", path=table,
+                             field=f"line {line}: depth_m")
+        if name in depths:
+            raise InputError(f"{name!r} is listed twice", path=table, field=f"line {line}: file")
+        depths[name] = z
+    missing = [p.name for p in pngs if p.name not in depths]
+    if missing:
+        raise InputError(f"does not list {', '.join(missing)}; add a row per frame or move the file out",
+                         path=table)
+    return [(folder / name, z) for name, z in sorted(depths.items())]

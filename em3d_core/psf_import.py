@@ -269,6 +269,19 @@ def cut_kernel(img: np.ndarray, centre_px: tuple[float, float], kernel_px: int, 
     return shifted / total
 
 
+def check_saturation(raw: np.ndarray, max_count: float | None, *, name: str = "") -> None:
+    """InputError when a pixel of ``raw`` reaches ``max_count`` (the largest ADC code): a clipped PSF.
+
+    ``max_count`` None: the largest value of an integer frame's type (255 for 8 bits)."""
+    r = np.asarray(raw)
+    top = np.iinfo(r.dtype).max if r.dtype.kind in "ui" else np.inf
+    limit = min(float(max_count), top) if max_count is not None else top
+    n = int(np.count_nonzero(r >= limit))
+    if n:
+        raise InputError(f"{n} pixel(s) at or above the maximum code {limit:g}: the PSF is clipped (shorten the "
+                         "exposure), or the frame's bit depth is not the camera's sensor.bit_depth", path=name or None)
+
+
 def import_frame(raw: np.ndarray, *, settings: ImportSettings, kernel_px: int,
                  name: str = "") -> tuple[np.ndarray, PSFMeasurement]:
     """Kernel (kernel_px, kernel_px) summing to 1 and :class:`PSFMeasurement` of one point-source frame."""
@@ -370,7 +383,8 @@ class ImportResult:
 
 
 def import_psf_stack(frames: Sequence[tuple[str, float, np.ndarray]], *, pixel_pitch_m: float,
-                     wavelengths_m: np.ndarray, settings: ImportSettings = ImportSettings()) -> ImportResult:
+                     wavelengths_m: np.ndarray, max_count: float | None = None,
+                     settings: ImportSettings = ImportSettings()) -> ImportResult:
     """A :class:`PSFStack` from point-source frames at known distances.
 
     Parameters
@@ -379,6 +393,7 @@ def import_psf_stack(frames: Sequence[tuple[str, float, np.ndarray]], *, pixel_p
         along the optical axis from the entrance pupil) and the (H, W) raw frame in ADC counts.
     pixel_pitch_m : the sensor's pixel pitch (m), recorded in the stack.
     wavelengths_m : the source's spectral samples (m), recorded in the stack.
+    max_count : the sensor's largest ADC code (``sensor.max_count``); a frame reaching it is clipped.
     settings : :class:`ImportSettings`.
 
     Returns
@@ -388,8 +403,8 @@ def import_psf_stack(frames: Sequence[tuple[str, float, np.ndarray]], *, pixel_p
     Raises
     ------
     InputError
-        Fewer than two frames, duplicate or non-positive distances, a frame without a PSF or too small
-        for the kernel, a rotation that does not turn one way over depth.
+        Fewer than two frames, duplicate or non-positive distances, a saturated frame, a frame without a
+        PSF or too small for the kernel, a rotation that does not turn one way over depth.
     """
     settings.validate()
     if len(frames) < 2:
@@ -408,6 +423,7 @@ def import_psf_stack(frames: Sequence[tuple[str, float, np.ndarray]], *, pixel_p
     for n, r in zip(names, raws):
         if r.ndim != 2:
             raise InputError(f"expected a 2-D single-channel frame, got shape {r.shape}", path=n)
+        check_saturation(r, max_count, name=n)
     kernel_px = settings.kernel_px
     if kernel_px is None:
         # the default size, or the largest that fits every frame around its PSF

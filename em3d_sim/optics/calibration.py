@@ -27,7 +27,7 @@ import numpy as np
 
 from em3d_core.camera import Calibration, Camera
 from em3d_sim.optics.lobes import find_lobes
-from em3d_core.psf_import import unwrap_axis_angles  # noqa: F401  (re-exported: one helper, in the core)
+from em3d_core.psf_import import unwrap_axis_angles
 from em3d_core.psf_stack import PSFStack
 
 

@@ -29,11 +29,11 @@ OUTPUTS = ["psf_stack.npz", "camera.toml", "psf_report.json", "doe_phase.png", "
            "calibration.png"]
 
 
-@click.command("psf")
+@click.group("psf", invoke_without_command=True)
 @click.option("--preset", "preset", default=None, help="Named camera preset (e.g. em3d-prototype).")
 @click.option("--camera", "camera_path", type=click.Path(dir_okay=False), default=None,
               help="Camera file (TOML) instead of a preset.")
-@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Output directory.")
+@click.option("--out", "out", default=None, type=click.Path(file_okay=False), help="Output directory (required).")
 @click.option("--n-depths", default=64, show_default=True, type=click.IntRange(8, 1024),
               help="Depths of the stack (uniform in 1/z).")
 @click.option("--estimator", default="lobe_centroid", show_default=True,
@@ -45,14 +45,25 @@ OUTPUTS = ["psf_stack.npz", "camera.toml", "psf_report.json", "doe_phase.png", "
               help="Rebuild PRESET from the em3d_core.camera defaults and write it, calibrated, as "
                    "em3d_core/presets/PRESET.toml (the shipped preset).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def psf(preset: str | None, camera_path: str | None, out: str, n_depths: int, estimator: str, force: bool,
-        update_preset: bool, no_progress: bool) -> None:
+@click.pass_context
+def psf(ctx: click.Context, preset: str | None, camera_path: str | None, out: str | None, n_depths: int,
+        estimator: str, force: bool, update_preset: bool, no_progress: bool) -> None:
     """DOE design, depth-dependent DH PSF stack, rotation-to-depth calibration and figures.
 
     Writes OUT/psf_stack.npz (depths_m, psf [K,H,W] each summing to 1, pixel_pitch_m, wavelengths_m),
     OUT/camera.toml (the camera with its [calibration]), OUT/psf_report.json and figures. The stack
     is cached ($EM3D_CACHE_DIR or ~/.cache/em3d) under a key of every optics parameter.
+
+    `em3d psf import DIR` builds the stack from measured point-source frames instead.
     """
+    if ctx.invoked_subcommand is not None:
+        given = [name for name, v in (("--preset", preset), ("--camera", camera_path), ("--out", out)) if v]
+        if given or force or update_preset or no_progress:
+            raise click.UsageError(f"{', '.join(given) or 'options'}: give them after "
+                                   f"'{ctx.invoked_subcommand}' (em3d psf {ctx.invoked_subcommand} --help)")
+        return
+    if out is None:
+        raise click.UsageError("Missing option '--out'.")
     from em3d_core.camera import PRESET_DIR, PRESETS, Camera, load_camera, preset_camera, save_camera
     from em3d_core.errors import InputError
     from em3d_core.io import prepare_out_dir, write_json
@@ -164,3 +175,99 @@ def psf(preset: str | None, camera_path: str | None, out: str, n_depths: int, es
                f"fit residual {np.degrees(cal.residual_rms_rad):.3f} deg RMS{others}; peak "
                f"{100 * design.report['quantized_gains']['peak_gain']:+.0f} %, contrast "
                f"{100 * design.report['quantized_gains']['contrast_gain']:+.0f} % (as built); wrote {out_dir}")
+
+
+IMPORT_OUTPUTS = ["psf_stack.npz", "psf_import.json", "psf_import_kernels.png", "psf_import_rotation.png"]
+#: rotation between measured neighbours above which the stack's in-between kernels are poor blends
+#: (em3d-prototype frames every 7 deg give kernels within 0.994 correlation of the true ones, every 22 deg 0.63)
+BLEND_WARN_STEP_DEG = 10.0
+
+
+@psf.command("import")
+@click.argument("folder", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--camera", "camera_path", type=click.Path(dir_okay=False), default=None,
+              help="Camera file (TOML) of the camera that took the frames: pixel pitch, bit depth, spectrum.")
+@click.option("--preset", "preset", default=None, help="Named camera preset instead of --camera.")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Output directory (psf_stack.npz, psf_import.json, figures).")
+@click.option("--n-depths", default=64, show_default=True, type=click.IntRange(2, 1024),
+              help="Depths of the stack, uniform in 1/z over the measured span.")
+@click.option("--kernel-px", default=None, type=click.IntRange(3, 4095),
+              help="Odd kernel size in pixels [default: 129, or the largest that fits every frame].")
+@click.option("--intensity", default="balanced", show_default=True, type=click.Choice(["balanced", "sliding_sum"]),
+              help="How the polarizer mosaic is removed: 'balanced' scales the four 2x2 sub-lattices to one "
+                   "energy (exact for a point source, full resolution); 'sliding_sum' sums every 2x2 block "
+                   "(exact for any polarization, blurred by a 2 px box).")
+@click.option("--force", is_flag=True, help="Overwrite existing outputs.")
+def psf_import(folder: Path, camera_path: str | None, preset: str | None, out: Path, n_depths: int,
+               kernel_px: int | None, intensity: str, force: bool) -> None:
+    """PSF stack from measured point-source frames (a pinhole at known distances, Fig. S5).
+
+    FOLDER holds one raw frame (8- or 16-bit PNG) per distance. The distance is in each file name
+    (z_0.650m.png, 650mm.png, 65cm.png) or in the folder's CSV with the columns file,depth_m (metres
+    from the entrance pupil). Each frame is background-subtracted (median of its border), the PSF
+    centred on the midpoint of its two lobes with sub-pixel accuracy and normalized to sum 1; the
+    lobe axis must turn one way over depth. The kernels are resampled linearly in 1/z onto depths
+    uniform in 1/z over the measured span (measure densely: a blend of two kernels rotated far apart
+    is not the PSF between them).
+
+    Writes OUT/psf_stack.npz (the format of `em3d psf`), OUT/psf_import.json (settings and per-frame
+    centre, angle, background, noise) and the figures psf_import_kernels.png and psf_import_rotation.png.
+    """
+    import warnings
+
+    from em3d_core.camera import load_camera, preset_camera
+    from em3d_core.errors import InputError
+    from em3d_core.io import prepare_out_dir, psf_frame_distances, read_raw, write_json
+    from em3d_core.psf_import import ImportSettings, import_psf_stack
+    from em3d_sim.optics.calibration import RotationTable, fit_rotation
+    from em3d_sim.optics.figures import save_calibration_figure, save_psf_figure
+
+    if (preset is None) == (camera_path is None):
+        raise InputError("give exactly one of --camera CAM.toml or --preset NAME", field="--camera/--preset")
+    cam = preset_camera(preset) if preset else load_camera(camera_path)
+    if folder.exists() and out.exists() and out.resolve() == folder.resolve():
+        raise InputError("must not be the frames' folder (the figures would join the frames)", path=out,
+                         field="--out")
+    settings = ImportSettings(kernel_px=kernel_px, n_depths=n_depths, intensity=intensity)
+    settings.validate()
+    listed = psf_frame_distances(folder)
+    frames = [(str(path), z, read_raw(path)) for path, z in listed]
+    res = import_psf_stack(frames, pixel_pitch_m=cam.sensor.pixel_pitch_m, wavelengths_m=cam.illumination.wavelengths_m(),
+                           max_count=cam.sensor.max_count, settings=settings)
+    a_rad, b_rad_m, resid = fit_rotation(res.depths_m, res.angles_rad)
+    steps_deg = np.degrees(np.abs(np.diff(res.angles_rad)))
+    out_dir = prepare_out_dir(out, IMPORT_OUTPUTS, force=force)
+    res.stack.save(out_dir / "psf_stack.npz")
+
+    per_frame = [{"file": Path(name).name, "depth_m": float(z), "centre_v_px": m.centre_px[0],
+                  "centre_u_px": m.centre_px[1], "angle_rad": m.angle_rad, "angle_unwrapped_rad": float(a),
+                  "angle_deg": float(np.degrees(m.angle_rad)), "lobe_separation_px": m.separation_px,
+                  "lobe_extent_px": m.extent_px, "background_counts": m.background, "noise_counts": m.noise,
+                  "peak_snr": m.peak_snr, "channel_gains": m.channel_gains}
+                 for name, z, m, a in zip(res.names, res.depths_m, res.measurements, res.angles_rad)]
+    report = {
+        "folder": str(folder), "camera": str(camera_path) if camera_path else f"preset:{preset}",
+        "settings": {**dataclasses.asdict(settings), "kernel_px": res.kernel_px},
+        "pixel_pitch_m": res.stack.pixel_pitch_m, "wavelengths_m": res.stack.wavelengths_m,
+        "stack_depths_m": res.stack.depths_m,
+        "rotation_span_deg": float(np.degrees(res.angles_rad[-1] - res.angles_rad[0])),
+        "max_rotation_step_deg": float(steps_deg.max()),
+        "rotation_fit": {"model": "a_minus_b_over_z", "a_rad": a_rad, "b_rad_m": b_rad_m,
+                         "residual_rms_deg": float(np.degrees(resid))},
+        "per_frame": per_frame,
+    }
+    write_json(out_dir / "psf_import.json", report)
+    show = np.unique(np.linspace(0, len(res.depths_m) - 1, min(9, len(res.depths_m))).round().astype(int))
+    save_psf_figure(out_dir / "psf_import_kernels.png", {"measured": res.kernels[show]}, res.depths_m[show],
+                    crop_px=min(48, res.kernel_px))
+    table = RotationTable(depths_m=res.depths_m, angles_rad=res.angles_rad,
+                          separation_px=np.array([m.separation_px for m in res.measurements]))
+    save_calibration_figure(out_dir / "psf_import_rotation.png", {"measured (second moments)": table}, a_rad, b_rad_m)
+    if steps_deg.max() > BLEND_WARN_STEP_DEG:
+        warnings.warn(f"the lobes turn up to {steps_deg.max():.0f} deg between measured distances: the stack's "
+                      "kernels between them are blends of two rotated PSFs; measure more densely "
+                      f"(steps under {BLEND_WARN_STEP_DEG:g} deg)", stacklevel=1)
+    click.echo(f"{len(res.depths_m)} frames, {res.depths_m[0]:.3f}-{res.depths_m[-1]:.3f} m, rotation "
+               f"{report['rotation_span_deg']:.1f} deg (fit a - b/z residual {np.degrees(resid):.2f} deg RMS), "
+               f"{res.kernel_px} px kernels, {n_depths} depths; wrote {out_dir}")
