@@ -190,7 +190,7 @@ def measure_psf(img: np.ndarray, noise: float, *, settings: ImportSettings, name
     """Centre, lobe-axis angle, separation and peak SNR of the PSF in a background-free image.
 
     The lobes are the pixels above ``threshold`` of the smoothed peak inside a square of ``window_px``
-    (default the kernel size) around the peak; their weights ``max(S - threshold * peak, 0)`` give the
+    (default :data:`DEFAULT_KERNEL_PX`; it must hold both lobes) around the peak; their weights ``max(S - threshold * peak, 0)`` give the
     centroid (the lobes' midpoint) and the second moments (the axis orientation).
 
     Returns
@@ -214,7 +214,7 @@ def measure_psf(img: np.ndarray, noise: float, *, settings: ImportSettings, name
         raise InputError(f"no point-source image: the brightest spot is {snr:.1f} noise sigmas above the "
                          f"background (at least {settings.min_snr:g} needed); is the pinhole in view?",
                          path=name or None)
-    half = (window_px or settings.kernel_px or DEFAULT_KERNEL_PX) // 2
+    half = (window_px or DEFAULT_KERNEL_PX) // 2
     v0, v1 = max(0, pv - half), min(s.shape[0], pv + half + 1)
     u0, u1 = max(0, pu - half), min(s.shape[1], pu + half + 1)
     win = s[v0:v1, u0:u1]
@@ -287,7 +287,8 @@ def import_frame(raw: np.ndarray, *, settings: ImportSettings, kernel_px: int,
     """Kernel (kernel_px, kernel_px) summing to 1 and :class:`PSFMeasurement` of one point-source frame."""
     img, bg, noise, gains, origin = point_source_intensity(raw, method=settings.intensity, settings=settings,
                                                            name=name)
-    (cv, cu), angle, sep, snr, extent = measure_psf(img, noise, settings=settings, name=name, window_px=kernel_px)
+    (cv, cu), angle, sep, snr, extent = measure_psf(img, noise, settings=settings, name=name,
+                                                    window_px=max(kernel_px, DEFAULT_KERNEL_PX))
     if extent + 2 > kernel_px // 2:
         raise InputError(f"the PSF's lobes reach {extent:.0f} px from its centre: a {kernel_px} px kernel would cut "
                          "them (a larger frame, or a larger --kernel-px)", path=name or None)
