@@ -282,21 +282,34 @@ def check_saturation(raw: np.ndarray, max_count: float | None, *, name: str = ""
                          "exposure), or the frame's bit depth is not the camera's sensor.bit_depth", path=name or None)
 
 
-def import_frame(raw: np.ndarray, *, settings: ImportSettings, kernel_px: int,
-                 name: str = "") -> tuple[np.ndarray, PSFMeasurement]:
-    """Kernel (kernel_px, kernel_px) summing to 1 and :class:`PSFMeasurement` of one point-source frame."""
+def measure_frame(raw: np.ndarray, *, settings: ImportSettings, window_px: int = DEFAULT_KERNEL_PX,
+                  name: str = "") -> tuple[np.ndarray, tuple[float, float], PSFMeasurement]:
+    """Intensity image, its frame origin (v, u) and the :class:`PSFMeasurement` of one point-source frame
+    (:func:`point_source_intensity` then :func:`measure_psf` in a ``window_px`` square)."""
     img, bg, noise, gains, origin = point_source_intensity(raw, method=settings.intensity, settings=settings,
                                                            name=name)
-    (cv, cu), angle, sep, snr, extent = measure_psf(img, noise, settings=settings, name=name,
-                                                    window_px=max(kernel_px, DEFAULT_KERNEL_PX))
-    if extent + 2 > kernel_px // 2:
-        raise InputError(f"the PSF's lobes reach {extent:.0f} px from its centre: a {kernel_px} px kernel would cut "
-                         "them (a larger frame, or a larger --kernel-px)", path=name or None)
-    kernel = cut_kernel(img, (cv, cu), kernel_px, name=name)
+    (cv, cu), angle, sep, snr, extent = measure_psf(img, noise, settings=settings, name=name, window_px=window_px)
     meas = PSFMeasurement(centre_px=(cv + origin[0], cu + origin[1]), angle_rad=angle, separation_px=sep,
                           background=bg, noise=noise, peak_snr=snr, extent_px=extent,
                           channel_gains=tuple(tuple(float(g) for g in row) for row in gains))
-    return kernel, meas
+    return img, origin, meas
+
+
+def frame_kernel(img: np.ndarray, origin: tuple[float, float], meas: PSFMeasurement, kernel_px: int, *,
+                 name: str = "") -> np.ndarray:
+    """The ``kernel_px`` kernel of a measured frame (:func:`measure_frame`), summing to 1; InputError
+    when it would cut the lobes or does not fit in the frame."""
+    if meas.extent_px + 2 > kernel_px // 2:
+        raise InputError(f"the PSF's lobes reach {meas.extent_px:.0f} px from its centre: a {kernel_px} px kernel "
+                         "would cut them (a larger frame, or a larger --kernel-px)", path=name or None)
+    return cut_kernel(img, (meas.centre_px[0] - origin[0], meas.centre_px[1] - origin[1]), kernel_px, name=name)
+
+
+def import_frame(raw: np.ndarray, *, settings: ImportSettings, kernel_px: int,
+                 name: str = "") -> tuple[np.ndarray, PSFMeasurement]:
+    """Kernel (kernel_px, kernel_px) summing to 1 and :class:`PSFMeasurement` of one point-source frame."""
+    img, origin, meas = measure_frame(raw, settings=settings, window_px=max(kernel_px, DEFAULT_KERNEL_PX), name=name)
+    return frame_kernel(img, origin, meas, kernel_px, name=name), meas
 
 
 # ------------------------------------------------------------------------------------ over depth
@@ -425,20 +438,14 @@ def import_psf_stack(frames: Sequence[tuple[str, float, np.ndarray]], *, pixel_p
         if r.ndim != 2:
             raise InputError(f"expected a 2-D single-channel frame, got shape {r.shape}", path=n)
         check_saturation(r, max_count, name=n)
+    window = max(settings.kernel_px or DEFAULT_KERNEL_PX, DEFAULT_KERNEL_PX)
+    measured = [measure_frame(r, settings=settings, window_px=window, name=n) for n, r in zip(names, raws)]
     kernel_px = settings.kernel_px
-    if kernel_px is None:
-        # the default size, or the largest that fits every frame around its PSF
-        fit = DEFAULT_KERNEL_PX
-        for n, r in zip(names, raws):
-            img, _, noise, _, _ = point_source_intensity(r, method=settings.intensity, settings=settings, name=n)
-            centre, *_ = measure_psf(img, noise, settings=settings, name=n, window_px=DEFAULT_KERNEL_PX)
-            fit = min(fit, largest_kernel_px(img.shape, centre))
-        kernel_px = max(fit, 3)
-    kernels, meas = [], []
-    for n, r in zip(names, raws):
-        k, m = import_frame(r, settings=settings, kernel_px=kernel_px, name=n)
-        kernels.append(k)
-        meas.append(m)
+    if kernel_px is None:           # the default size, or the largest that fits every frame around its PSF
+        kernel_px = max(3, min([DEFAULT_KERNEL_PX] + [
+            largest_kernel_px(img.shape, (m.centre_px[0] - o[0], m.centre_px[1] - o[1])) for img, o, m in measured]))
+    kernels = [frame_kernel(img, o, m, kernel_px, name=n) for n, (img, o, m) in zip(names, measured)]
+    meas = [m for _, _, m in measured]
     kern = np.stack(kernels)
     angles = check_rotation(depths, np.array([m.angle_rad for m in meas]), names, settings=settings)
     grid, psf = resample_stack(depths, kern, settings.n_depths)

@@ -144,6 +144,7 @@ def test_mislabelled_frames_fail_the_rotation_check(tmp_path, psf_stack):
     ("unreadable", "cannot read image"),
     ("same_folder", "must not be the frames' folder"),
     ("options_before", "give them after 'import'"),
+    ("even_kernel", "--kernel-px: must be an odd number"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, psf_stack, case, pattern):
     frames = tmp_path / "frames"
@@ -166,6 +167,8 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, psf_stack, case, pattern):
         args += ["--kernel-px", 129]
     elif case == "unreadable":
         (frames / "z_0.8000m.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")
+    elif case == "even_kernel":
+        args += ["--kernel-px", 64]
     elif case == "same_folder":
         args = [frames, "--preset", "em3d-prototype", "--out", frames]
     res = (CliRunner().invoke(main, ["psf", "--preset", "em3d-prototype", "import", frames, "--out", out])
