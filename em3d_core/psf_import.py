@@ -120,14 +120,12 @@ def border_background(img: np.ndarray, border_px: int) -> tuple[float, float]:
     return med, float(1.4826 * np.median(np.abs(vals - med)))
 
 
-def _lobe_weights(img: np.ndarray, *, threshold: float, smooth_px: float) -> tuple[np.ndarray, float]:
-    """Thresholded weights ``max(S - threshold * max S, 0)`` of the smoothed, background-free image S,
-    and the smoothed peak."""
+def _lobe_weights(img: np.ndarray, *, threshold: float, smooth_px: float) -> np.ndarray:
+    """Thresholded weights ``max(S - threshold * max S, 0)`` of the smoothed, background-free image S."""
     from scipy.ndimage import gaussian_filter
 
     s = gaussian_filter(img, smooth_px) if smooth_px > 0 else img
-    peak = float(s.max())
-    return np.clip(s - threshold * peak, 0.0, None), peak
+    return np.clip(s - threshold * float(s.max()), 0.0, None)
 
 
 def _smoothed_noise(noise: float, smooth_px: float) -> float:
@@ -135,16 +133,15 @@ def _smoothed_noise(noise: float, smooth_px: float) -> float:
     return noise / (2.0 * np.sqrt(np.pi) * smooth_px) if smooth_px > 0 else noise
 
 
-def point_source_intensity(raw: np.ndarray, *, method: str, settings: ImportSettings,
-                           name: str = "") -> tuple[np.ndarray, float, float, np.ndarray, tuple[float, float]]:
+def point_source_intensity(raw: np.ndarray, *, method: str,
+                           settings: ImportSettings) -> tuple[np.ndarray, float, float, np.ndarray, tuple[float, float]]:
     """Background-free intensity image of a point-source frame, free of the polarizer mosaic.
 
     Parameters
     ----------
     raw : (H, W) array_like, ADC counts (H, W even for ``"balanced"``).
     method : ``"balanced"`` or ``"sliding_sum"`` (module docstring).
-    settings : :class:`ImportSettings` (border, smoothing, threshold, min_snr).
-    name : the frame's file, for errors.
+    settings : :class:`ImportSettings` (border, smoothing, threshold).
 
     Returns
     -------
@@ -170,7 +167,7 @@ def point_source_intensity(raw: np.ndarray, *, method: str, settings: ImportSett
             bgs[i, j], noises[i, j] = border_background(r[i::2, j::2], max(1, settings.border_px // 2))
             img[i::2, j::2] = r[i::2, j::2] - bgs[i, j]
     # energy of each sub-lattice in the PSF's neighbourhood (the thresholded lobes, dilated)
-    w, _ = _lobe_weights(img, threshold=settings.threshold, smooth_px=max(settings.smooth_px, 1.0))
+    w = _lobe_weights(img, threshold=settings.threshold, smooth_px=max(settings.smooth_px, 1.0))
     if not np.any(w > 0):
         return img, float(bgs.mean()), float(noises.mean()), gains, (0.0, 0.0)
     from scipy.ndimage import binary_dilation
@@ -190,8 +187,9 @@ def measure_psf(img: np.ndarray, noise: float, *, settings: ImportSettings, name
     """Centre, lobe-axis angle, separation and peak SNR of the PSF in a background-free image.
 
     The lobes are the pixels above ``threshold`` of the smoothed peak inside a square of ``window_px``
-    (default :data:`DEFAULT_KERNEL_PX`; it must hold both lobes) around the peak; their weights ``max(S - threshold * peak, 0)`` give the
-    centroid (the lobes' midpoint) and the second moments (the axis orientation).
+    (default :data:`DEFAULT_KERNEL_PX`; it must hold both lobes) around the peak; their weights
+    ``max(S - threshold * peak, 0)`` give the centroid (the lobes' midpoint) and the second moments (the
+    axis orientation).
 
     Returns
     -------
@@ -286,8 +284,7 @@ def measure_frame(raw: np.ndarray, *, settings: ImportSettings, window_px: int =
                   name: str = "") -> tuple[np.ndarray, tuple[float, float], PSFMeasurement]:
     """Intensity image, its frame origin (v, u) and the :class:`PSFMeasurement` of one point-source frame
     (:func:`point_source_intensity` then :func:`measure_psf` in a ``window_px`` square)."""
-    img, bg, noise, gains, origin = point_source_intensity(raw, method=settings.intensity, settings=settings,
-                                                           name=name)
+    img, bg, noise, gains, origin = point_source_intensity(raw, method=settings.intensity, settings=settings)
     (cv, cu), angle, sep, snr, extent = measure_psf(img, noise, settings=settings, name=name, window_px=window_px)
     meas = PSFMeasurement(centre_px=(cv + origin[0], cu + origin[1]), angle_rad=angle, separation_px=sep,
                           background=bg, noise=noise, peak_snr=snr, extent_px=extent,

@@ -233,8 +233,9 @@ def psf_import(folder: Path, camera_path: str | None, preset: str | None, out: P
     settings.validate()
     listed = psf_frame_distances(folder)
     frames = [(str(path), z, read_raw(path)) for path, z in listed]
-    res = import_psf_stack(frames, pixel_pitch_m=cam.sensor.pixel_pitch_m, wavelengths_m=cam.illumination.wavelengths_m(),
-                           max_count=cam.sensor.max_count, settings=settings)
+    res = import_psf_stack(frames, pixel_pitch_m=cam.sensor.pixel_pitch_m,
+                           wavelengths_m=cam.illumination.wavelengths_m(), max_count=cam.sensor.max_count,
+                           settings=settings)
     a_rad, b_rad_m, resid = fit_rotation(res.depths_m, res.angles_rad)
     steps_deg = np.degrees(np.abs(np.diff(res.angles_rad)))
     out_dir = prepare_out_dir(out, IMPORT_OUTPUTS, force=force)
