@@ -6,11 +6,11 @@ measurement"; Supplementary Fig. S5). This module turns one raw frame per distan
 the simulator would have written (:func:`import_psf_stack`):
 
 1. intensity (:func:`point_source_intensity`): the polarizer mosaic must not imprint on the kernel.
-   ``"balanced"`` (default) scales each of the four 2x2-mosaic sub-lattices to the same energy: a
-   point source has one polarization state, so behind each polarizer the image is the same PSF times
-   that polarizer's transmission for the state, and the balance removes it exactly at full
-   resolution. ``"sliding_sum"`` is the core's 2x2 sliding sum (:func:`em3d_core.depth_cue.s0_sliding_sum`),
-   exact whatever the polarization but blurred by a 2 x 2 px box, centred half a pixel down and right;
+   Each of the four 2x2-mosaic sub-lattices is scaled to the same energy: a point source has one
+   polarization state, so behind each polarizer the image is the same PSF times that polarizer's
+   transmission for the state, and the balance removes it exactly, at full resolution. (The sliding
+   2x2 sum of :func:`em3d_core.depth_cue.s0_sliding_sum` would blur the kernel by its 2 x 2 box,
+   which :mod:`em3d_core.dh_spectra` applies itself: the stack holds the pixel PSF, as simulated.)
 2. background (:func:`border_background`): median and MAD noise of the frame's border;
 3. the PSF (:func:`measure_psf`): threshold at ``threshold`` of the smoothed peak around the brightest
    spot (the two DH lobes); the centre is the intensity centroid of the thresholded pair (the lobes'
@@ -36,8 +36,6 @@ import numpy as np
 from em3d_core.errors import InputError
 from em3d_core.psf_stack import PSFStack
 
-INTENSITY_METHODS = ("balanced", "sliding_sum")
-
 #: the simulator's kernel size (em3d_sim.optics.psf.PSFSettings.kernel_px), the default here
 DEFAULT_KERNEL_PX = 129
 
@@ -51,7 +49,6 @@ class ImportSettings:
     kernel_px : odd kernel size (pixels); None: :data:`DEFAULT_KERNEL_PX`, or the largest odd size that
         fits every frame around its PSF when that is smaller.
     n_depths : depths of the output stack (uniform in 1/z over the measured span).
-    intensity : one of :data:`INTENSITY_METHODS`.
     threshold : fraction of the smoothed peak above which pixels belong to the lobes.
     smooth_px : Gaussian sigma (pixels) of the smoothing used to find the peak and the lobes.
     min_snr : the smoothed peak must stand this many noise sigmas above the background.
@@ -63,7 +60,6 @@ class ImportSettings:
 
     kernel_px: int | None = None
     n_depths: int = 64
-    intensity: str = "balanced"
     threshold: float = 0.3
     smooth_px: float = 1.0
     min_snr: float = 10.0
@@ -76,9 +72,6 @@ class ImportSettings:
             raise InputError(f"must be an odd number >= 3, got {self.kernel_px}", field="--kernel-px")
         if self.n_depths < 2:
             raise InputError(f"must be at least 2, got {self.n_depths}", field="--n-depths")
-        if self.intensity not in INTENSITY_METHODS:
-            raise InputError(f"must be one of {', '.join(INTENSITY_METHODS)}, got {self.intensity!r}",
-                             field="--intensity")
         if not 0 < self.threshold < 1:
             raise InputError(f"must be in (0, 1), got {self.threshold}", field="threshold")
 
@@ -97,7 +90,7 @@ class PSFMeasurement:
     noise : background noise sigma (same unit).
     peak_snr : smoothed peak above the background, in smoothed-noise sigmas.
     extent_px : distance (px) from the centre to the farthest pixel of the thresholded lobes.
-    channel_gains : (2, 2) the factors that balanced the mosaic's sub-lattices (ones for "sliding_sum").
+    channel_gains : (2, 2) the factors that balanced the mosaic's sub-lattices.
     """
 
     centre_px: tuple[float, float]
@@ -133,33 +126,27 @@ def _smoothed_noise(noise: float, smooth_px: float) -> float:
     return noise / (2.0 * np.sqrt(np.pi) * smooth_px) if smooth_px > 0 else noise
 
 
-def point_source_intensity(raw: np.ndarray, *, method: str,
-                           settings: ImportSettings) -> tuple[np.ndarray, float, float, np.ndarray, tuple[float, float]]:
-    """Background-free intensity image of a point-source frame, free of the polarizer mosaic.
+def point_source_intensity(raw: np.ndarray, *,
+                           settings: ImportSettings) -> tuple[np.ndarray, float, float, np.ndarray]:
+    """Background-free intensity image of a point-source frame, its polarizer mosaic balanced.
+
+    Each 2x2 sub-lattice (one polarizer angle, whatever the layout) loses its own border background,
+    then is scaled so that its energy near the PSF (the thresholded lobes, dilated) is the mean of the
+    four: exact for one polarization state over the PSF (a point source through scalar optics).
 
     Parameters
     ----------
-    raw : (H, W) array_like, ADC counts (H, W even for ``"balanced"``).
-    method : ``"balanced"`` or ``"sliding_sum"`` (module docstring).
+    raw : (H, W) array_like, ADC counts, H and W even.
     settings : :class:`ImportSettings` (border, smoothing, threshold).
 
     Returns
     -------
-    img : float64 intensity, background subtracted (counts).
+    img : (H, W) float64 intensity, background subtracted (counts).
     background, noise : the background level and noise sigma removed / measured (counts of ``img``).
-    gains : (2, 2) sub-lattice gains applied (ones for ``"sliding_sum"``).
-    origin : (v, u) frame position of ``img[0, 0]`` (0.5, 0.5 for the sliding sum).
+    gains : (2, 2) sub-lattice gains applied, at (row % 2, col % 2).
     """
     r = np.asarray(raw, dtype=np.float64)
     gains = np.ones((2, 2))
-    if method == "sliding_sum":
-        from em3d_core.depth_cue import s0_sliding_sum
-
-        img = s0_sliding_sum(r).astype(np.float64)
-        bg, noise = border_background(img, settings.border_px)
-        return img - bg, bg, noise, gains, (0.5, 0.5)
-    if method != "balanced":
-        raise InputError(f"must be one of {', '.join(INTENSITY_METHODS)}, got {method!r}", field="--intensity")
     img = np.empty_like(r)
     bgs, noises = np.empty((2, 2)), np.empty((2, 2))
     for i in range(2):
@@ -169,7 +156,7 @@ def point_source_intensity(raw: np.ndarray, *, method: str,
     # energy of each sub-lattice in the PSF's neighbourhood (the thresholded lobes, dilated)
     w = _lobe_weights(img, threshold=settings.threshold, smooth_px=max(settings.smooth_px, 1.0))
     if not np.any(w > 0):
-        return img, float(bgs.mean()), float(noises.mean()), gains, (0.0, 0.0)
+        return img, float(bgs.mean()), float(noises.mean()), gains
     from scipy.ndimage import binary_dilation
 
     near = binary_dilation(w > 0, iterations=max(4, int(np.ceil(4 * settings.smooth_px))))
@@ -179,7 +166,7 @@ def point_source_intensity(raw: np.ndarray, *, method: str,
         for i in range(2):
             for j in range(2):
                 img[i::2, j::2] *= gains[i, j]
-    return img, float((bgs * gains).mean()), float((noises * gains).mean()), gains, (0.0, 0.0)
+    return img, float((bgs * gains).mean()), float((noises * gains).mean()), gains
 
 
 def measure_psf(img: np.ndarray, noise: float, *, settings: ImportSettings, name: str = "",
@@ -281,32 +268,32 @@ def check_saturation(raw: np.ndarray, max_count: float | None, *, name: str = ""
 
 
 def measure_frame(raw: np.ndarray, *, settings: ImportSettings, window_px: int = DEFAULT_KERNEL_PX,
-                  name: str = "") -> tuple[np.ndarray, tuple[float, float], PSFMeasurement]:
-    """Intensity image, its frame origin (v, u) and the :class:`PSFMeasurement` of one point-source frame
+                  name: str = "") -> tuple[np.ndarray, PSFMeasurement]:
+    """Intensity image and :class:`PSFMeasurement` of one point-source frame
     (:func:`point_source_intensity` then :func:`measure_psf` in a ``window_px`` square)."""
-    img, bg, noise, gains, origin = point_source_intensity(raw, method=settings.intensity, settings=settings)
-    (cv, cu), angle, sep, snr, extent = measure_psf(img, noise, settings=settings, name=name, window_px=window_px)
-    meas = PSFMeasurement(centre_px=(cv + origin[0], cu + origin[1]), angle_rad=angle, separation_px=sep,
+    img, bg, noise, gains = point_source_intensity(raw, settings=settings)
+    centre, angle, sep, snr, extent = measure_psf(img, noise, settings=settings, name=name, window_px=window_px)
+    meas = PSFMeasurement(centre_px=centre, angle_rad=angle, separation_px=sep,
                           background=bg, noise=noise, peak_snr=snr, extent_px=extent,
                           channel_gains=tuple(tuple(float(g) for g in row) for row in gains))
-    return img, origin, meas
+    return img, meas
 
 
-def frame_kernel(img: np.ndarray, origin: tuple[float, float], meas: PSFMeasurement, kernel_px: int, *,
+def frame_kernel(img: np.ndarray, meas: PSFMeasurement, kernel_px: int, *,
                  name: str = "") -> np.ndarray:
     """The ``kernel_px`` kernel of a measured frame (:func:`measure_frame`), summing to 1; InputError
     when it would cut the lobes or does not fit in the frame."""
     if meas.extent_px + 2 > kernel_px // 2:
         raise InputError(f"the PSF's lobes reach {meas.extent_px:.0f} px from its centre: a {kernel_px} px kernel "
                          "would cut them (a larger frame, or a larger --kernel-px)", path=name or None)
-    return cut_kernel(img, (meas.centre_px[0] - origin[0], meas.centre_px[1] - origin[1]), kernel_px, name=name)
+    return cut_kernel(img, meas.centre_px, kernel_px, name=name)
 
 
 def import_frame(raw: np.ndarray, *, settings: ImportSettings, kernel_px: int,
                  name: str = "") -> tuple[np.ndarray, PSFMeasurement]:
     """Kernel (kernel_px, kernel_px) summing to 1 and :class:`PSFMeasurement` of one point-source frame."""
-    img, origin, meas = measure_frame(raw, settings=settings, window_px=max(kernel_px, DEFAULT_KERNEL_PX), name=name)
-    return frame_kernel(img, origin, meas, kernel_px, name=name), meas
+    img, meas = measure_frame(raw, settings=settings, window_px=max(kernel_px, DEFAULT_KERNEL_PX), name=name)
+    return frame_kernel(img, meas, kernel_px, name=name), meas
 
 
 # ------------------------------------------------------------------------------------ over depth
@@ -439,10 +426,9 @@ def import_psf_stack(frames: Sequence[tuple[str, float, np.ndarray]], *, pixel_p
     measured = [measure_frame(r, settings=settings, window_px=window, name=n) for n, r in zip(names, raws)]
     kernel_px = settings.kernel_px
     if kernel_px is None:           # the default size, or the largest that fits every frame around its PSF
-        kernel_px = max(3, min([DEFAULT_KERNEL_PX] + [
-            largest_kernel_px(img.shape, (m.centre_px[0] - o[0], m.centre_px[1] - o[1])) for img, o, m in measured]))
-    kernels = [frame_kernel(img, o, m, kernel_px, name=n) for n, (img, o, m) in zip(names, measured)]
-    meas = [m for _, _, m in measured]
+        kernel_px = max(3, min([DEFAULT_KERNEL_PX] + [largest_kernel_px(img.shape, m.centre_px) for img, m in measured]))
+    kernels = [frame_kernel(img, m, kernel_px, name=n) for n, (img, m) in zip(names, measured)]
+    meas = [m for _, m in measured]
     kern = np.stack(kernels)
     angles = check_rotation(depths, np.array([m.angle_rad for m in meas]), names, settings=settings)
     grid, psf = resample_stack(depths, kern, settings.n_depths)

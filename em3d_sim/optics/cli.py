@@ -179,7 +179,8 @@ def psf(ctx: click.Context, preset: str | None, camera_path: str | None, out: st
 
 IMPORT_OUTPUTS = ["psf_stack.npz", "psf_import.json", "psf_import_kernels.png", "psf_import_rotation.png"]
 #: rotation between measured neighbours above which the stack's in-between kernels are poor blends
-#: (em3d-prototype frames every 7 deg give kernels within 0.994 correlation of the true ones, every 22 deg 0.63)
+#: (em3d-prototype, tests/sim/test_psf_import_cli.py: 24 frames 7 deg apart give grid kernels of correlation
+#: >= 0.995 with the true ones, 8 frames up to 26 deg apart only 0.64 between them)
 BLEND_WARN_STEP_DEG = 10.0
 
 
@@ -194,18 +195,15 @@ BLEND_WARN_STEP_DEG = 10.0
               help="Depths of the stack, uniform in 1/z over the measured span.")
 @click.option("--kernel-px", default=None, type=click.IntRange(3, 4095),
               help="Odd kernel size in pixels [default: 129, or the largest that fits every frame].")
-@click.option("--intensity", default="balanced", show_default=True, type=click.Choice(["balanced", "sliding_sum"]),
-              help="How the polarizer mosaic is removed: 'balanced' scales the four 2x2 sub-lattices to one "
-                   "energy (exact for a point source, full resolution); 'sliding_sum' sums every 2x2 block "
-                   "(exact for any polarization, blurred by a 2 px box).")
 @click.option("--force", is_flag=True, help="Overwrite existing outputs.")
 def psf_import(folder: Path, camera_path: str | None, preset: str | None, out: Path, n_depths: int,
-               kernel_px: int | None, intensity: str, force: bool) -> None:
+               kernel_px: int | None, force: bool) -> None:
     """PSF stack from measured point-source frames (a pinhole at known distances, Fig. S5).
 
     FOLDER holds one raw frame (8- or 16-bit PNG) per distance. The distance is in each file name
     (z_0.650m.png, 650mm.png, 65cm.png) or in the folder's CSV with the columns file,depth_m (metres
-    from the entrance pupil). Each frame is background-subtracted (median of its border), the PSF
+    from the entrance pupil). Each frame is background-subtracted (median of its border), its four
+    polarizer sub-lattices scaled to one energy (a point source has one polarization state), the PSF
     centred on the midpoint of its two lobes with sub-pixel accuracy and normalized to sum 1; the
     lobe axis must turn one way over depth. The kernels are resampled linearly in 1/z onto depths
     uniform in 1/z over the measured span (measure densely: a blend of two kernels rotated far apart
@@ -229,7 +227,7 @@ def psf_import(folder: Path, camera_path: str | None, preset: str | None, out: P
     if folder.exists() and out.exists() and out.resolve() == folder.resolve():
         raise InputError("must not be the frames' folder (the figures would join the frames)", path=out,
                          field="--out")
-    settings = ImportSettings(kernel_px=kernel_px, n_depths=n_depths, intensity=intensity)
+    settings = ImportSettings(kernel_px=kernel_px, n_depths=n_depths)
     settings.validate()
     listed = psf_frame_distances(folder)
     frames = [(str(path), z, read_raw(path)) for path, z in listed]

@@ -63,21 +63,12 @@ def test_balanced_intensity_removes_the_mosaic_and_the_background():
     psf = two_lobes((128, 140), centre, angle, total=3e6)
     gains = np.array([[0.6, 1.3], [1.0, 0.8]])                  # a polarized source behind four polarizers
     raw = frame(psf, gains=gains)
-    img, bg, noise, g, origin = point_source_intensity(raw, method="balanced", settings=SET)
-    assert origin == (0.0, 0.0)
+    img, bg, noise, g = point_source_intensity(raw, settings=SET)
     np.testing.assert_allclose(g * gains, np.mean(g * gains), rtol=0.01)    # the gains undo the mosaic
     assert bg == pytest.approx(40.0 * np.mean(g), rel=0.02) and noise == pytest.approx(1.5 * np.mean(g), rel=0.2)
     assert corr(img, psf) > 0.999
     raw_corr = corr(raw.astype(float), psf)
     assert raw_corr < corr(img, psf) - 1e-3                     # the mosaic did imprint on the raw frame
-
-
-def test_sliding_sum_intensity_sits_half_a_pixel_down_right():
-    centre = (64.25, 70.6)
-    raw = frame(two_lobes((128, 140), centre, 0.3, total=3e6), gains=np.array([[0.6, 1.3], [1.0, 0.8]]))
-    img, _, _, _, origin = point_source_intensity(raw, method="sliding_sum", settings=SET)
-    (cv, cu), *_ = measure_psf(img, 10.0, settings=SET)
-    assert abs(cv + origin[0] - centre[0]) < 0.05 and abs(cu + origin[1] - centre[1]) < 0.05
 
 
 def _frames(depths, angles, *, shape=(128, 128)):

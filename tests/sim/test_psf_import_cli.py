@@ -102,7 +102,9 @@ def test_import_round_trip_against_the_simulated_stack(tmp_path, psf_stack):
     dev = np.angle(np.exp(2j * (got - ref))) / 2
     assert np.abs(np.degrees(dev)).max() < 1.0
     assert rep["rotation_fit"]["residual_rms_deg"] < 0.5
-    assert rep["settings"]["kernel_px"] == 129 and rep["settings"]["intensity"] == "balanced"
+    assert rep["settings"]["kernel_px"] == 129
+    gains = np.array([r["channel_gains"] for r in rows])           # the polarized pinhole did imprint
+    assert np.all(gains.max(axis=(1, 2)) / gains.min(axis=(1, 2)) > 1.3)
     for name in ("psf_import_kernels.png", "psf_import_rotation.png"):
         assert (out / name).stat().st_size > 0
     again = run(frames, "--camera", cam, "--out", out)
@@ -114,8 +116,7 @@ def test_densely_measured_stack_matches_the_true_kernels(tmp_path, psf_stack):
     """Frames every ~7 deg of rotation: the imported kernels at the grid depths are the true ones."""
     depths = 1 / np.linspace(1 / 0.5, 1 / 1.8, 24)
     write_frames(tmp_path / "frames", psf_stack, depths)
-    res = run(tmp_path / "frames", "--preset", "em3d-prototype", "--out", tmp_path / "out", "--n-depths", 40,
-              "--intensity", "sliding_sum")
+    res = run(tmp_path / "frames", "--preset", "em3d-prototype", "--out", tmp_path / "out", "--n-depths", 40)
     assert res.exit_code == 0, res.output
     assert "warning" not in res.stderr
     st = PSFStack.load(tmp_path / "out" / "psf_stack.npz")
