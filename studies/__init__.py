@@ -26,5 +26,12 @@ The studies, each with its command:
 
         python -m studies.cue_confidence --suite paper --out cue_study/
 
+``cue_bounds``
+    The Cramer-Rao bounds on one cue window's depth (blind with the window's leakage: the target;
+    blind periodic; known texture) against depth, texture feature size and contrast, through the
+    shipped camera's PSF stack::
+
+        python -m studies.cue_bounds --out bounds/ [--mean-counts C] [--window 96] [--quick]
+
 Their tests are in ``tests/studies/``.
 """
