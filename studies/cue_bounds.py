@@ -2,7 +2,7 @@
 
 The bounds of :func:`em3d_core.cue_bound.depth_bounds` (issue 14, "the bound") for the shipped camera:
 a fronto-parallel window of ``window_px`` (the camera's cue window, 96 px) of the sliding 2 x 2 sum,
-through the camera's PSF stack (:func:`em3d_sim.optics.build_psf_stack`, cached), with the sensor's
+through the camera's PSF stack (:func:`em3d_sim.optics.build_psf_stack`, cached; or ``--stack``'s file), with the sensor's
 noise at one mean level per raw pixel (shot, read and quantization noise,
 :func:`em3d_core.cue_bound.raw_noise_var`; default half the full well), for a Gaussian texture of
 feature size ``f`` px (white noise low-passed by a Gaussian of ``f / 2`` px; 1 px: white) and contrast
@@ -25,7 +25,7 @@ Usage::
 
     python -m studies.cue_bounds --out DIR [--mean-counts C] [--window PX] [--z-range 0.5 1.8]
         [--n-depths 14] [--features 1 2 4 8 15 30] [--contrasts 0.05 0.1 0.16 0.3 0.5]
-        [--contrast-ref 0.16] [--panel-depth 1.0] [--quick] [--force] [--no-progress]
+        [--contrast-ref 0.16] [--panel-depth 1.0] [--stack psf_stack.npz] [--quick] [--force] [--no-progress]
 
 About 2 s after the PSF stack is cached (the first call per window size builds the spectra tables,
 ~1 s; every case is then a few milliseconds).
@@ -45,7 +45,7 @@ from em3d_core.errors import InputError
 from em3d_core.psf_stack import PSFStack
 
 __all__ = ["BoundsSettings", "BoundGrid", "QUICK", "depth_grid", "bound_grid", "contrast_curves",
-           "format_tables", "study_figure", "load_inputs", "run_study", "main"]
+           "format_tables", "study_figure", "read_stack", "load_inputs", "run_study", "main"]
 
 #: what the study writes into --out
 OUTPUTS = ("cue_bounds.json", "cue_bounds.png")
@@ -89,7 +89,7 @@ class BoundsSettings:
         if stack is not None:
             lo, hi = float(np.min(stack.depths_m)), float(np.max(stack.depths_m))
             for name, zs in (("--z-range", zr), ("--panel-depth", (self.panel_depth_m,))):
-                if min(zs) < lo or max(zs) > hi:
+                if min(zs) < lo * (1 - 1e-9) or max(zs) > hi * (1 + 1e-9):
                     raise InputError(f"must lie within the PSF stack's {lo:.3f}-{hi:.3f} m, got "
                                      f"{', '.join(f'{z:g}' for z in zs)}", field=name)
         if not 2 <= self.n_depths <= 1000:
@@ -250,20 +250,43 @@ def study_figure(path: Path, grid: BoundGrid, curves: BoundGrid, settings: Bound
     save_figure(fig, path)
 
 
-def load_inputs(settings: BoundsSettings):
-    """The camera (:data:`CAMERA`) and its PSF stack (built or read from the cache), with ``settings``
-    validated against them (:class:`InputError` naming the option)."""
+def read_stack(path: Path) -> PSFStack:
+    """A ``psf_stack.npz`` (:meth:`PSFStack.save`: ``em3d psf``'s, or a measured one); a missing or
+    malformed file is an :class:`InputError` naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("no such PSF stack file", path=path)
+    try:
+        stack = PSFStack.load(path)
+    except (OSError, KeyError, ValueError, EOFError) as exc:
+        raise InputError(f"not a PSF stack file ({exc})", path=path) from None
+    z, psf = np.asarray(stack.depths_m, float), np.asarray(stack.psf)
+    if psf.ndim != 3 or z.ndim != 1 or z.size < 2 or psf.shape[0] != z.size:
+        raise InputError(f"needs (K,) depths and (K, H, W) kernels, K >= 2; got {z.shape} and {psf.shape}", path=path)
+    if not (np.all(np.isfinite(z)) and np.all(z > 0) and np.all(np.diff(z) > 0) and np.all(np.isfinite(psf))):
+        raise InputError("depths must be positive and increasing, the kernels finite", path=path)
+    return stack
+
+
+def load_inputs(settings: BoundsSettings, stack_path: Path | None = None):
+    """The camera (:data:`CAMERA`) and its PSF stack (built or read from the cache; or read from
+    ``stack_path``), with ``settings`` validated against them (:class:`InputError` naming the option)."""
     from em3d_core.camera import preset_camera
-    from em3d_sim.optics import build_psf_stack
 
     camera = preset_camera(CAMERA)
     settings.validate(max_count=camera.sensor.max_count)
-    stack = build_psf_stack(camera)
+    if stack_path is None:
+        from em3d_sim.optics import build_psf_stack
+
+        stack = build_psf_stack(camera)
+    else:
+        stack = read_stack(stack_path)
     settings.validate(stack, camera.sensor.max_count)
     return camera, stack
 
 
-def run_study(settings: BoundsSettings, camera, stack: PSFStack, out: Path, *, progress: bool = True) -> dict[str, Any]:
+def run_study(settings: BoundsSettings, camera, stack: PSFStack, out: Path, *, stack_source: str = "simulated",
+              progress: bool = True) -> dict[str, Any]:
     """Tabulate the bounds of ``camera`` (its sensor noise, its cue window) through ``stack``, write the
     JSON and the figure into ``out``; return the JSON's content with the tables as text under ``"text"``
     (not written)."""
@@ -287,7 +310,7 @@ def run_study(settings: BoundsSettings, camera, stack: PSFStack, out: Path, *, p
                                 "std contrast x mean_counts per raw pixel"},
         "noise": {"gain_e_per_count": gain, "read_noise_e": float(sensor.read_noise_e),
                   "noise_var_counts2": noise, "full_well_e": float(sensor.full_well_e)},
-        "stack": {"key": stack.key, "depths": int(len(stack.depths_m)), "z_min_m": float(np.min(stack.depths_m)),
+        "stack": {"source": stack_source, "key": stack.key, "depths": int(len(stack.depths_m)), "z_min_m": float(np.min(stack.depths_m)),
                   "z_max_m": float(np.max(stack.depths_m)), "kernel_px": list(stack.psf.shape[1:])},
         "cases": grid.cases(),
         "panel_depth": panel.cases(),
@@ -321,6 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--contrasts", type=float, nargs="+", default=list(d.contrasts), help="texture contrasts")
     ap.add_argument("--contrast-ref", type=float, default=d.contrast_ref, help="contrast of the depth table")
     ap.add_argument("--panel-depth", type=float, default=d.panel_depth_m, help="depth of the contrast table (m)")
+    ap.add_argument("--stack", type=Path, default=None,
+                    help="a psf_stack.npz to use instead of the camera's simulated stack (em3d psf's, or a measured one)")
     ap.add_argument("--quick", action="store_true", help="a reduced grid (3 depths, 2 features, 2 contrasts)")
     ap.add_argument("--force", action="store_true", help="overwrite an earlier study in --out")
     ap.add_argument("--no-progress", action="store_true")
@@ -336,9 +361,10 @@ def main(argv: list[str] | None = None) -> int:
             settings = replace(settings, n_depths=QUICK.n_depths, feature_px=QUICK.feature_px,
                                contrasts=QUICK.contrasts, contrast_ref=QUICK.contrast_ref)
         settings.validate()
-        camera, stack = load_inputs(settings)
+        camera, stack = load_inputs(settings, a.stack)
         out = prepare_out_dir(a.out, list(OUTPUTS), force=a.force)
-        result = run_study(settings, camera, stack, out, progress=not a.no_progress)
+        result = run_study(settings, camera, stack, out, progress=not a.no_progress,
+                           stack_source="simulated" if a.stack is None else str(a.stack))
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
