@@ -88,28 +88,46 @@ def bounds(z, feature_px=4.0, contrast=0.2, mean=MEAN, noise=NOISE, window=34, s
 
 
 # ------------------------------------------------------------------ the known-texture bound
-@pytest.mark.parametrize("feature_px", [1.0, 4.0])
-def test_known_bound_is_the_fisher_information_of_monte_carlo_textured_images(feature_px):
-    """Random textures of the model on a 64 px torus (masked to the bounds' frequencies), each imaged
-    through the stack at 1/z +- du: the mean over 200 draws of sum_x (d image / dz)^2 / sigma2 is the
-    known-texture information (the spread of the mean is ~0.4 % in sigma)."""
-    n, z, du, draws = 64, 0.9, 1e-3, 200
-    rng = np.random.default_rng(3)
+def known_monte_carlo(z: float, feature_px: float, n: int, *, masked: bool, draws: int = 200, seed: int = 3) -> float:
+    """sigma_z (m) from the mean over ``draws`` random textures of the model on an n px torus (masked to the
+    bounds' frequencies, or not) of sum_x (d image / dz)^2 / sigma2, each imaged through the stack at
+    1/z +- du (spatial finite differences of the kernels)."""
+    du = 1e-3
+    rng = np.random.default_rng(seed)
     u = 1 / z
     dk = np.zeros((n, n))
     dk[:33, :33] = (STACK.kernel_at(1 / (u + du)) - STACK.kernel_at(1 / (u - du))) / (2 * du)   # d kernel / d(1/z)
     g = np.zeros((n, n))
     tk = texture_kernel(feature_px, 0.2, MEAN)
     g[:tk.shape[0], :tk.shape[1]] = tk
-    tf = np.fft.fft2(g) * kept_mask(n)
+    tf = np.fft.fft2(g) * (kept_mask(n) if masked else 1.0)
     info = []
     for _ in range(draws):
         t = np.fft.fft2(rng.standard_normal((n, n))) * tf
         dm = np.fft.ifft2(t * np.fft.fft2(dk)).real
         info.append(np.sum(dm ** 2) / NOISE)
-    sigma_mc = z * z / np.sqrt(np.mean(info))          # d(1/z) -> dz
-    known = bounds(z, feature_px, window=n + 2).known_m[0]
+    return z * z / np.sqrt(np.mean(info))          # d(1/z) -> dz
+
+
+@pytest.mark.parametrize("feature_px", [1.0, 4.0])
+def test_known_bound_is_the_fisher_information_of_monte_carlo_textured_images(feature_px):
+    """Random textures on a 64 px torus, masked to the bounds' frequencies (DC and the rings below 2.5
+    bins left out): the Monte Carlo information (200 draws, ~0.4 % in sigma) is the known-texture bound."""
+    sigma_mc = known_monte_carlo(0.9, feature_px, 64, masked=True)
+    known = bounds(0.9, feature_px, window=66).known_m[0]
     assert abs(sigma_mc / known - 1) < 0.02, (sigma_mc, known)
+
+
+@pytest.mark.xfail(strict=True, reason="depth_bounds sums the known-texture information over the blind "
+                   "estimator's bins (DC and the rings below 2.5 bins left out), not over the full frequency plane "
+                   "its docstring states: a coarse texture's known bound comes out several times too large "
+                   "(15 px on the shipped stack: 1.7x; 30 px: 13-22x); reported to the lead")
+def test_known_bound_is_the_information_of_the_whole_image():
+    """Unmasked textures: a coarse (12 px) texture's information lies largely in the lowest rings, which
+    a known texture does not need to leave out."""
+    sigma_mc = known_monte_carlo(0.9, 12.0, 64, masked=False)
+    known = bounds(0.9, 12.0, window=66).known_m[0]
+    assert abs(sigma_mc / known - 1) < 0.03, (sigma_mc, known)
 
 
 # ------------------------------------------------------------------ the blind bounds against the exact Gaussian
