@@ -27,7 +27,7 @@ Usage::
         [--n-depths 14] [--features 1 2 4 8 15 30] [--contrasts 0.05 0.1 0.16 0.3 0.5]
         [--contrast-ref 0.16] [--panel-depth 1.0] [--stack psf_stack.npz] [--quick] [--force] [--no-progress]
 
-About 2 s after the PSF stack is cached (the first call per window size builds the spectra tables,
+A few seconds once the PSF stack is cached (the first call per window size builds the spectra tables,
 ~1 s; every case is then a few milliseconds).
 """
 from __future__ import annotations
