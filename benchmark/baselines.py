@@ -168,8 +168,17 @@ def run_methods(raw: np.ndarray, camera: Camera, *, methods: tuple[str, ...] | N
     if "em3d_paper" in wanted:
         out["em3d_paper"] = MethodOutput(_recon_of(paper), t_paper, _info(paper, t_paper))
     if "em3d_improved" in wanted:
+        from em3d_core.errors import InputError
+
         t2 = time.perf_counter()
-        imp = reconstruct(raw, camera, method="improved")
-        t_imp = time.perf_counter() - t2
-        out["em3d_improved"] = MethodOutput(_recon_of(imp), t_imp, _info(imp, t_imp))
+        try:
+            imp = reconstruct(raw, camera, method="improved")
+        except InputError as exc:
+            # a frame the improved method refuses (its likelihood cue finds no DH signal, or only at
+            # the ends of the stack): no depth at all, scored as such, beside the other methods
+            out["em3d_improved"] = MethodOutput(Recon(z=np.full(shape, np.nan)), time.perf_counter() - t2,
+                                                {"refused": exc.detail})
+        else:
+            t_imp = time.perf_counter() - t2
+            out["em3d_improved"] = MethodOutput(_recon_of(imp), t_imp, _info(imp, t_imp))
     return {m: out[m] for m in METHODS if m in out}

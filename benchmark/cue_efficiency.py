@@ -31,7 +31,6 @@ from em3d_core.depth_cue import s0_sliding_sum
 from em3d_core.likelihood_cue import likelihood_depth
 from em3d_core.psf_stack import PSFStack
 
-TEXTURE_DIR = Path(__file__).resolve().parents[1] / "scenes" / "textures"
 
 
 @dataclass(frozen=True)
@@ -104,7 +103,9 @@ def null_frame(name: str, camera: Camera, size: int, mean: float, rng: np.random
     else:
         from PIL import Image
 
-        im = np.asarray(Image.open(TEXTURE_DIR / f"{name}.png").convert("L"), dtype=np.float64)
+        from benchmark.suites import SCENES_DIR
+
+        im = np.asarray(Image.open(SCENES_DIR / "textures" / f"{name}.png").convert("L"), dtype=np.float64)
         reps = (-(-size // im.shape[0]), -(-size // im.shape[1]))
         im = np.tile(im, reps)[:size, :size]
         img = mean * im / im.mean()

@@ -11,7 +11,8 @@ raw pixel):
 
       I_known(z) = sum_k S(k) |dH_z(k)/dz|^2 / sigma2
 
-  over the full frequency plane (the sliding sum's box cancels: it filters signal and noise alike).
+  over the full frequency plane but DC (the sliding sum's box cancels: it filters signal and noise
+  alike).
   A single snapshot cannot reach it: it needs the sharp texture.
 * **Blind** (texture unknown, the target). The texture is a Gaussian field of known spectrum S (the
   window's, estimated), so the window is Gaussian with spectrum ``lambda_z = S |H_z B|^2 + sigma2
@@ -60,7 +61,7 @@ def texture_spectrum(tex: TextureModel, kv: np.ndarray, ku: np.ndarray) -> np.nd
     if tex.feature_px <= 1:
         return np.full(np.shape(kv), var)
     s2 = (tex.feature_px / 2) ** 2
-    f = np.linspace(-0.5, 0.5, 401)
+    f = np.linspace(-0.5, 0.5, 400, endpoint=False)         # one period of the frequency axis
     mean = np.mean(np.exp(-4 * np.pi ** 2 * s2 * f ** 2)) ** 2
     return var * np.exp(-4 * np.pi ** 2 * s2 * (np.asarray(kv) ** 2 + np.asarray(ku) ** 2)) / mean
 
@@ -96,7 +97,8 @@ def _blind_information(sp: WindowSpectra, s: np.ndarray, sig: np.ndarray, noise_
 
 def depth_bounds(stack: PSFStack, z_m: np.ndarray, window_px: int, spectrum: TextureModel,
                  noise_var: float) -> DepthBounds:
-    """The Cramer-Rao bounds (m) on the depth of a window of ``window_px`` at depths ``z_m`` (m).
+    """The Cramer-Rao bounds (m) on the depth of a window of ``window_px`` at depths ``z_m`` (m); NaN
+    outside the stack's depths.
 
     ``spectrum``: the texture (:class:`TextureModel`). ``noise_var``: one raw pixel's noise variance
     (counts^2), e.g. :func:`raw_noise_var`. The blind bound with leakage uses the untapered window
@@ -108,10 +110,17 @@ def depth_bounds(stack: PSFStack, z_m: np.ndarray, window_px: int, spectrum: Tex
         sp = window_spectra(stack, window_px, taper_alpha=alpha)
         s = sp.position_of(z)
         sig = texture_spectrum(spectrum, sp.kv, sp.ku)[None, :]
-        out.append((sp, s, sig, z * z * sp.inv_step / np.sqrt(_blind_information(sp, s, sig, noise_var))))
-    sp, s, sig, _ = out[1]
-    # |dH/ds|^2 = G_00 + G_11 - 2 G_01 (the stack's linear interpolation), the box's |B|^2 = G_n divided out
+        out.append(z * z * sp.inv_step / np.sqrt(_blind_information(sp, s, sig, noise_var)))
+    # the known texture: every bin but DC (its information sits at the lowest frequencies for a coarse
+    # texture, which the blind estimator's bins leave out); |dH/ds|^2 = G_00 + G_11 - 2 G_01 (the stack's
+    # linear interpolation), the box's |B|^2 = G_n divided out
+    sp = window_spectra(stack, window_px, taper_alpha=-1.0, min_radius_bins=0.5)
+    s = sp.position_of(z)
+    sig = texture_spectrum(spectrum, sp.kv, sp.ku)[None, :]
     k0 = np.minimum(np.floor(s).astype(int), sp.n_depths - 2)
     dh2 = (sp.g_self[k0] + sp.g_self[k0 + 1] - 2 * sp.g_cross[k0]).astype(float) / sp.g_noise.astype(float)[None, :]
     i_known = 2.0 * np.sum(sig * np.maximum(dh2, 0.0), axis=1) / float(noise_var)
-    return DepthBounds(blind_m=out[0][3], blind_periodic_m=out[1][3], known_m=z * z * sp.inv_step / np.sqrt(i_known))
+    known = z * z * sp.inv_step / np.sqrt(i_known)
+    outside = (z < np.min(stack.depths_m)) | (z > np.max(stack.depths_m))     # no kernel there: no bound
+    out = [np.where(outside, np.nan, b) for b in out]
+    return DepthBounds(blind_m=out[0], blind_periodic_m=out[1], known_m=np.where(outside, np.nan, known))

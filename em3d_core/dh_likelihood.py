@@ -58,7 +58,8 @@ class LikelihoodSettings:
     radial, angular : orders of the texture's log-spectrum basis (:func:`texture_basis`).
     coarse_max_freq : highest frequency (cycles/pixel) of the coarse depth search.
     iterations : Fisher-scoring steps of the refinement (and of the null fit).
-    coarse_iterations : Fisher-scoring steps of the texture fit at each stack depth of the coarse search.
+    coarse_iterations : Fisher-scoring steps of the texture fit at each candidate depth of the coarse search.
+    coarse_candidates : stack depths, ranked by the log-spectrum regression, whose likelihood is compared.
     max_step : largest change of the stack position per refinement step (stack depths).
     """
 
@@ -66,7 +67,8 @@ class LikelihoodSettings:
     angular: int = 1
     coarse_max_freq: float = 0.15
     iterations: int = 6
-    coarse_iterations: int = 5
+    coarse_iterations: int = 4
+    coarse_candidates: int = 4
     max_step: float = 0.5
 
 
@@ -91,7 +93,8 @@ class WindowFits:
 
 
 def periodograms(patches: np.ndarray, spectra: WindowSpectra, *, workers: int = 1) -> np.ndarray:
-    """(N, M) float32 ``|FFT(w (x - mean))|^2`` of each patch (N, n, n) at the model's bins."""
+    """(N, M) float32 ``|FFT(w D x)|^2`` of each patch (N, n, n) at the model's bins (``D`` the
+    prewhitening Laplacian; grouped bins: their mean)."""
     from scipy.ndimage import convolve
 
     x = np.asarray(patches, dtype=np.float32)
@@ -101,7 +104,7 @@ def periodograms(patches: np.ndarray, spectra: WindowSpectra, *, workers: int = 
     f = sfft.rfft2(x, workers=workers, overwrite_x=True).reshape(x.shape[0], -1)[:, spectra.bins]
     p = np.square(f.real)
     p += np.square(f.imag)
-    return p
+    return spectra.aggregate(p)
 
 
 def _basis(spectra: WindowSpectra, settings: LikelihoodSettings) -> np.ndarray:
@@ -123,44 +126,44 @@ def _smooth_fit(logp: np.ndarray, base: np.ndarray, b: np.ndarray, w: np.ndarray
     if w is None:
         c, *_ = np.linalg.lstsq(b.astype(np.float64), r.T.astype(np.float64), rcond=None)
         return c.T
-    a = np.einsum("nm,mi,mj->nij", w, b, b, dtype=np.float64, optimize=True)
+    p = b.shape[1]
+    a = (w @ (b[:, :, None] * b[:, None, :]).reshape(-1, p * p)).reshape(-1, p, p).astype(np.float64)
     rhs = (w * r) @ b
     return np.linalg.solve(a + 1e-9 * np.eye(b.shape[1]), rhs.astype(np.float64)[..., None])[..., 0]
 
 
-def _coarse(logp: np.ndarray, w: np.ndarray, logg: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted log-periodogram regression at every candidate transfer: (best index (N,), c (N, p)).
+def _coarse_rss(logs: np.ndarray, w: np.ndarray, logg: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Residual sums of squares (N, J) of the weighted log-spectrum regression ``logs ~ logg_j + b c``
+    of every window at every candidate transfer j, c profiled out: matrix products only.
 
-    ``logp`` (N, M), ``w`` (N, M) weights, ``logg`` (J, M) candidate log transfers, ``b`` (M, p).
-    RSS_j = sum w (l - g_j)^2 - b_j' A^-1 b_j with A = B' W B, b_j = B' W (l - g_j): matrix products only.
+    ``logs`` (N, M), ``w`` (N, M) weights, ``logg`` (J, M), ``b`` (M, p).
+    RSS_j = sum w (l - g_j)^2 - r_j' A^-1 r_j with A = B' W B (per window), r_j = B' W (l - g_j).
     """
-    wl = w * logp
-    s_ll = np.einsum("nm,nm->n", wl, logp, dtype=np.float64)
-    s_lg = wl @ logg.T                                           # (N, J)
-    s_gg = w @ (logg * logg).T                                    # (N, J)
+    wl = w * logs
+    s_ll = np.einsum("nm,nm->n", wl, logs, dtype=np.float64)
+    s_lg = wl @ logg.T                                            # (N, J)
+    s_gg = w @ (logg * logg).T                                     # (N, J)
     p = b.shape[1]
     a = (w @ (b[:, :, None] * b[:, None, :]).reshape(-1, p * p)).reshape(-1, p, p).astype(np.float64)
-    a += 1e-6 * np.eye(p) * np.trace(a, axis1=1, axis2=2)[:, None, None] / p
-    bw_l = wl @ b                                                # (N, p)
-    bw_g = np.stack([(w * b[:, i]) @ logg.T for i in range(p)], axis=1)   # (N, p, J)
-    rhs = (bw_l[:, :, None] - bw_g).astype(np.float64)
-    sol = np.linalg.solve(a, rhs)                                # (N, p, J)
-    rss = s_ll[:, None] - 2 * s_lg + s_gg - np.einsum("npj,npj->nj", rhs, sol)
-    j = np.argmin(rss, axis=1)
-    return j, sol[np.arange(j.size), :, j]
+    a += 1e-6 * np.eye(p) * (np.trace(a, axis1=1, axis2=2)[:, None, None] / p + 1e-30)
+    r = (wl @ b)[:, :, None] - np.stack([(w * b[:, i]) @ logg.T for i in range(p)], axis=1)   # (N, p, J)
+    r = r.astype(np.float64)
+    quad = np.einsum("npj,npj->nj", r, np.linalg.solve(a, r))
+    return s_ll[:, None] - 2 * s_lg + s_gg - quad
 
 
 def _scoring(p: np.ndarray, noise: np.ndarray, b: np.ndarray, c: np.ndarray, g_fn, s: np.ndarray | None,
-             iterations: int, max_step: float, s_max: float, c_max: np.ndarray
+             iterations: int, max_step: float, s_max: float, c_max: np.ndarray, nb: np.ndarray
              ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]:
     """Damped Fisher scoring (Levenberg-Marquardt, per window) of the Whittle likelihood of
     ``lambda = exp(b c) G(s) + noise``: a step is kept only where it lowers the window's NLL.
 
     ``g_fn(s)`` gives (G, dG/ds) (N, M); ``s`` None fits c alone with G = g_fn(None)[0]; ``c_max``
-    (p,) upper bounds of c (the projection of each step onto them). Returns (s, c, nll (N,), F (N, q, q))
-    at the best point found."""
+    (p,) upper bounds of c (the projection of each step onto them); ``nb`` (M,) the bins in each entry
+    (a group of n bins counts n times). Returns (s, c, nll (N,), F (N, q, q)) at the best point found."""
     pp = b.shape[1]
     n_win = p.shape[0]
+    bb = (b[:, :, None] * b[:, None, :]).reshape(b.shape[0], pp * pp)
     theta = c.astype(np.float64) if s is None else np.concatenate([s[:, None], c], axis=1).astype(np.float64)
     q = theta.shape[1]
     mu = np.full(n_win, 1e-3)
@@ -173,14 +176,25 @@ def _scoring(p: np.ndarray, noise: np.ndarray, b: np.ndarray, c: np.ndarray, g_f
         sig = tex * g
         lam = sig + noise
         inv = 1.0 / lam
-        nll = np.sum(np.log(lam) + p * inv, axis=1, dtype=np.float64)
-        dc = sig * inv                                               # d log lambda / d c_i = b_i * dc
-        cols = [b[None, :, i] * dc for i in range(pp)]
-        if s is not None:
-            cols = [tex * dg * inv] + cols
-        d = np.stack(cols, axis=1)                                   # (N, q, M)
-        f = np.einsum("nqm,nrm->nqr", d, d, dtype=np.float64, optimize=True)
-        u = np.einsum("nqm,nm->nq", d, p * inv - 1.0, dtype=np.float64)
+        nll = ((np.log(lam) + p * inv) @ nb).astype(np.float64)
+        # d log lambda / d c_i = b_i dc and d log lambda / d s = ds: the Fisher information and the score
+        # as matrix products with the basis (no (N, q, M) stack of derivatives)
+        dc = sig * inv
+        e = (p * inv - 1.0) * nb
+        dcw = dc * nb
+        f_cc = ((dcw * dc) @ bb).reshape(n_win, pp, pp)
+        u_c = (e * dc) @ b
+        if s is None:
+            f, u = f_cc, u_c
+        else:
+            ds = tex * dg * inv
+            f = np.empty((n_win, q, q), np.float32)
+            f[:, 1:, 1:] = f_cc
+            f[:, 0, 1:] = f[:, 1:, 0] = (dcw * ds) @ b
+            f[:, 0, 0] = (ds * ds) @ nb
+            u = np.concatenate([((e * ds).sum(axis=1))[:, None], u_c], axis=1)
+        f = f.astype(np.float64)
+        u = u.astype(np.float64)
         nll = np.where(np.isfinite(nll), nll, np.inf)
         if best is None:
             best = [theta.copy(), nll, f, u]
@@ -230,37 +244,36 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     noise = (np.asarray(noise_var, dtype=np.float32)[:, None] * spectra.g_noise[None, :])
     # starts from the log of the noise-subtracted periodogram (a textureless window starts textureless)
     logs = np.log(np.maximum(p - noise, np.float32(0.1) * noise) + np.float32(1e-30))
-    w = np.square(np.clip(1.0 - noise / np.maximum(p, 1e-30), 0.0, 1.0))      # each bin's share of signal, squared
+    nb = spectra.n_bins
+    # each bin's share of signal, squared, times its count: the weights of the log-spectrum regressions
+    w = np.square(np.clip(1.0 - noise / np.maximum(p, 1e-30), 0.0, 1.0)) * nb
     b = _basis(spectra, settings)
     c_max = _falling(settings)
-    # 1. coarse search: the Whittle likelihood profiled over the texture at every stack depth, at low
-    #    frequencies (where it changes slowly from one stack depth to the next)
+    # 1. coarse search. Every stack depth ranked by a weighted log-spectrum regression (matrix products
+    #    over all windows and depths at once), then the Whittle likelihood profiled over the texture at
+    #    the best few, at low frequencies (where it changes slowly from one stack depth to the next)
     k = spectra.n_depths
     low = np.hypot(spectra.kv, spectra.ku) <= settings.coarse_max_freq
-    bl, wl = b[low], w[:, low]
-    # weighted log-spectrum regression at each depth: A = B' W B per window (the same at every depth)
-    a_inv = np.linalg.inv(np.einsum("nm,mi,mj->nij", wl, bl, bl, dtype=np.float64, optimize=True)
-                          + 1e-9 * np.eye(bl.shape[1]))
-    rhs_base = (wl * logs[:, low]) @ bl
-    log_g = np.log(np.maximum(spectra.g_self[:, low], 1e-30))
-    nll_nodes = np.empty((n_win, k))
-    for j in range(k):
-        g_j = np.broadcast_to(spectra.g_self[j][low][None, :], (n_win, int(low.sum())))
-        rhs = (rhs_base - wl @ (bl * log_g[j][:, None])).astype(np.float64)
-        c_start = np.minimum(np.einsum("nij,nj->ni", a_inv, rhs), c_max)
-        _, _, nll_nodes[:, j], _ = _scoring(p[:, low], noise[:, low], bl, c_start, lambda _s: (g_j, None),
-                                            None, settings.coarse_iterations, 0.0, 0.0, c_max)
-    j = np.argmin(nll_nodes, axis=1)
+    bl = b[low]
+    rss = _coarse_rss(logs[:, low], w[:, low], np.log(np.maximum(spectra.g_self[:, low], 1e-30)), bl)
+    top = np.argsort(rss, axis=1)[:, :settings.coarse_candidates]                       # (N, C)
+    n_c = top.shape[1]
+    rows = np.repeat(np.arange(n_win), n_c)
+    g_c = spectra.g_self[top.ravel()][:, low]                                           # (N C, M_low)
+    c_start = np.minimum(_smooth_fit(logs[rows][:, low], np.log(np.maximum(g_c, 1e-30)), bl, w[rows][:, low]), c_max)
+    _, _, nll_c, _ = _scoring(p[rows][:, low], noise[rows][:, low], bl, c_start, lambda _s: (g_c, None), None,
+                              settings.coarse_iterations, 0.0, 0.0, c_max, nb[low])
+    j = top[np.arange(n_win), np.argmin(nll_c.reshape(n_win, n_c), axis=1)]
     s0 = j.astype(np.float64)
     # the texture at the chosen depth over all bins (the low bins' fit does not extrapolate), then both
     g_0 = spectra.g_self[j]
     c_start = np.minimum(_smooth_fit(logs, np.log(np.maximum(g_0, 1e-30)), b, w), c_max)
     _, c_coarse, _, _ = _scoring(p, noise, b, c_start, lambda _s: (g_0, None), None, settings.coarse_iterations,
-                                 0.0, 0.0, c_max)
+                                 0.0, 0.0, c_max, nb)
     # 2. refinement: Whittle likelihood, all bins, noise included
     s_max = float(k - 1)
     s, c, nll, f = _scoring(p, noise, b, c_coarse, lambda s_: spectra.transfer(s_), s0,
-                            settings.iterations, settings.max_step, s_max, c_max)
+                            settings.iterations, settings.max_step, s_max, c_max, nb)
     # 3. sigma of the stack position, the texture profiled out, bins' correlation by the taper
     nu = spectra.dof_factor
     with np.errstate(invalid="ignore"):
@@ -271,6 +284,7 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     # 4. null test: no DOE, a smooth texture through an in-focus lens
     g_focus = np.broadcast_to(spectra.g_focus[None, :], p.shape)
     c0 = np.minimum(_smooth_fit(logs, np.log(spectra.g_focus)[None, :], b, w), c_max)
-    _, _, nll0, _ = _scoring(p, noise, b, c0, lambda _s: (g_focus, None), None, settings.iterations, 0.0, 0.0, c_max)
+    _, _, nll0, _ = _scoring(p, noise, b, c0, lambda _s: (g_focus, None), None, settings.iterations, 0.0, 0.0, c_max,
+                             nb)
     return WindowFits(position=s, depth_m=z, sigma_m=sigma_z, llr=(nll0 - nll) / nu, nll=nll / nu,
                       coarse_position=s0)

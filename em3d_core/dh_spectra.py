@@ -36,6 +36,7 @@ bin of each conjugate pair is kept (:func:`half_plane_bins`), without the DC and
 from __future__ import annotations
 
 import functools
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -103,6 +104,12 @@ class WindowSpectra:
     dof_factor : ``nu = n^2 sum w^4 / (sum w^2)^2``: a tapered periodogram's bins are correlated, and a
         sum over them carries the information of ``1 / nu`` as many independent bins (1 without a taper).
     taper : (n, n) the taper (ones without one).
+    group_starts, counts : with grouping (:func:`window_spectra`'s ``group_above``), ``bins`` is sorted
+        by group, each entry of the arrays above is one group (its bins' mean transfer), starting at
+        ``group_starts`` in ``bins`` and holding ``counts`` bins. The noise-dominated high frequencies
+        are grouped so, where the DH's fine fringes are gone (the transfer is below 1e-4 of its peak
+        above 0.25 cycles/pixel): the likelihood of a group of n exponential bins of nearly one mean is
+        ``n (log lambda + mean P / lambda)``, at a ninth of the cost.
     """
 
     window_px: int
@@ -118,6 +125,19 @@ class WindowSpectra:
     taper_alpha: float
     dof_factor: float
     taper: np.ndarray
+    group_starts: np.ndarray | None = None
+    counts: np.ndarray | None = None
+
+    @property
+    def n_bins(self) -> np.ndarray:
+        """(M,) bins in each entry: 1 for single bins, the group's size for grouped ones."""
+        return np.ones(self.kv.size, np.float32) if self.counts is None else self.counts
+
+    def aggregate(self, power: np.ndarray) -> np.ndarray:
+        """(N, M) the means over each entry's bins of the periodograms ``power`` (N, bins.size)."""
+        if self.group_starts is None:
+            return power
+        return np.add.reduceat(power, self.group_starts, axis=1) / self.counts
 
     @property
     def n_depths(self) -> int:
@@ -181,22 +201,50 @@ def _autocorr_taper(w: np.ndarray, big: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=8)
-def _cached(stack_id: int, n: int, taper_alpha: float, min_radius_bins: float, max_freq: float) -> WindowSpectra:
-    return _build(_STACKS[stack_id], n, taper_alpha, min_radius_bins, max_freq)
+def _cached(stack_id: int, n: int, taper_alpha: float, min_radius_bins: float, max_freq: float,
+            group_above: float) -> WindowSpectra:
+    return _grouped(_build(_STACKS[stack_id], n, taper_alpha, min_radius_bins, max_freq), group_above)
+
+
+#: side of the blocks of the frequency grid that :func:`window_spectra` groups above ``group_above``
+GROUP_PX = 3
+
+
+def _grouped(sp: WindowSpectra, group_above: float) -> WindowSpectra:
+    """``sp`` with its bins above ``group_above`` cycles/pixel grouped in GROUP_PX x GROUP_PX blocks of the
+    grid: each group's transfers and frequencies are its bins' means, its count their number."""
+    if group_above <= 0:
+        return sp
+    n = sp.grid_px
+    iv, iu = np.divmod(sp.bins, n // 2 + 1)
+    single = np.hypot(sp.kv, sp.ku) <= group_above
+    block = (iv // GROUP_PX) * (n // 2 + 1) + iu // GROUP_PX
+    key = np.where(single, sp.bins, n * (n // 2 + 1) + block)   # singles keep their own bin's key
+    order = np.argsort(key, kind="stable")
+    uniq, starts, counts = np.unique(key[order], return_index=True, return_counts=True)
+
+    def mean(a: np.ndarray) -> np.ndarray:
+        return (np.add.reduceat(np.asarray(a, dtype=np.float64)[..., order], starts, axis=-1) / counts).astype(a.dtype)
+
+    return dataclasses.replace(sp, bins=sp.bins[order], kv=mean(sp.kv), ku=mean(sp.ku), g_self=mean(sp.g_self),
+                               g_cross=mean(sp.g_cross), g_noise=mean(sp.g_noise), g_focus=mean(sp.g_focus),
+                               group_starts=starts, counts=counts.astype(np.float32))
 
 
 _STACKS: dict[int, PSFStack] = {}
 
 
 def window_spectra(stack: PSFStack, window_px: int, *, taper_alpha: float = 1.0, min_radius_bins: float = 2.5,
-                   max_freq: float = 0.5) -> WindowSpectra:
+                   max_freq: float = 0.5, group_above: float = 0.0) -> WindowSpectra:
     """The :class:`WindowSpectra` of ``stack`` for windows of ``window_px`` (cached per stack object).
 
     ``taper_alpha``: Tukey fraction of the estimator's taper (1: Hann); a negative value gives the
-    untapered field spectrum (the bounds' model).
+    untapered field spectrum (the bounds' model). ``group_above`` > 0: bins above this frequency
+    (cycles/pixel) are grouped in 3 x 3 blocks of the grid (see :class:`WindowSpectra`).
     """
     _STACKS[id(stack)] = stack
-    return _cached(id(stack), int(window_px), float(taper_alpha), float(min_radius_bins), float(max_freq))
+    return _cached(id(stack), int(window_px), float(taper_alpha), float(min_radius_bins), float(max_freq),
+                   float(group_above))
 
 
 #: the prewhitening filter (a discrete Laplacian) applied to every window before its periodogram

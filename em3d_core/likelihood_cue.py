@@ -20,9 +20,19 @@ from em3d_core.errors import InputError
 from em3d_core.psf_stack import PSFStack
 from em3d_core.runtime import map_parallel
 
-__all__ = ["likelihood_depth", "require_dh_signal", "NO_DH_SIGNAL"]
+__all__ = ["likelihood_depth", "require_dh_signal", "NO_DH_SIGNAL", "OUT_OF_RANGE"]
 
-_CHUNK = 128  # windows per batch (bounds memory: 128 x 5 x 4.3k float32 per Fisher stack)
+_CHUNK = 128  # windows per batch (bounds memory: 128 x 6 x 1.3k float32 per Fisher stack)
+
+#: highest frequency (cycles/pixel) the estimator fits. Above 0.3 the DH transfer is below 1e-5 of its
+#: peak, yet those bins pin the tail of the texture's spectrum: fitting only up to 0.3 or 0.4 lets the
+#: null model (a smooth spectrum through an in-focus lens) mimic a blurred texture through the DH, and
+#: the null test then voids most windows of a 4 px-feature texture (benchmark.cue_efficiency --quick:
+#: coverage 100 % at 0.5, 28 % / 4 % at 0.4, 0 % at 0.3)
+MAX_FREQ = 0.5
+#: above this frequency (cycles/pixel) the estimator groups the bins (3 x 3 blocks of the grid,
+#: :func:`em3d_core.dh_spectra.window_spectra`): the DH transfer is below 1e-4 of its peak there
+GROUP_ABOVE = 0.25
 
 NO_DH_SIGNAL = ("no double-helix signal in this frame (every depth-cue window fails the null test): "
                 "is the camera file's PSF stack right, and does the frame come through the DH lens?")
@@ -56,7 +66,7 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
     win, stride = int(cfg.window_px), int(cfg.stride_px)
     sv, su = window_starts(img.shape[0], win, stride), window_starts(img.shape[1], win, stride)
     gv, gu = sv.size, su.size
-    spectra = window_spectra(stack, win, taper_alpha=cfg.likelihood_taper)
+    spectra = window_spectra(stack, win, taper_alpha=cfg.likelihood_taper, max_freq=MAX_FREQ, group_above=GROUP_ABOVE)
     gain = sensor.gain_e_per_count * (sensor.max_count / 255.0 if counts_8bit else 1.0)
     n = gv * gu
     fields = ("position", "depth_m", "sigma_m", "llr")
@@ -94,7 +104,14 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
                     sigma_m=np.where(inside, sigma, np.nan), llr=llr)
 
 
+OUT_OF_RANGE = ("every depth-cue window that holds a double-helix signal lies at an end of the PSF stack's "
+                "depths: the scene is nearer or farther than the camera measures")
+
+
 def require_dh_signal(cue: DepthCue) -> None:
-    """Raise :class:`InputError` (:data:`NO_DH_SIGNAL`) when no window of a likelihood cue is valid."""
-    if cue.estimator == "likelihood" and cue.depth_m.size and not np.any(cue.valid):
-        raise InputError(NO_DH_SIGNAL, field="frame")
+    """Raise :class:`InputError` when no window of a likelihood cue is valid: :data:`OUT_OF_RANGE` where
+    windows pass the null test but sit at an end of the stack, :data:`NO_DH_SIGNAL` otherwise."""
+    if cue.estimator != "likelihood" or not cue.depth_m.size or np.any(cue.valid):
+        return
+    passed = (cue.llr > cue.threshold) & ~np.isfinite(cue.raw_depth_m)
+    raise InputError(OUT_OF_RANGE if passed.any() else NO_DH_SIGNAL, field="frame")

@@ -28,6 +28,9 @@ FIGURES = {
                           [("theta_raw", "raw zenith (rad), n_s assumed", "magma"), ("phi_raw", "raw azimuth (rad)", "twilight")]),
     "3_raw_depth.png": ("Diffraction depth cue (Fig. S12d)", [("raw_depth", "raw depth (m), voids blank", "turbo"),
                                                              ("raw_confidence", "cepstrum confidence", "gray")]),
+    "3b_cue_sigma.png": ("Likelihood depth cue: uncertainty and null test", [
+        ("raw_sigma_pct", "sigma / depth (%), every window", "viridis"),
+        ("raw_llr", "null-test log-likelihood ratio", "magma")]),
     "4_continuity.png": ("Depth continuity (Fig. S12e)", [("gdolp", "GDOLP", "coolwarm"), ("labels", "segments", "tab10")]),
     "5_completed_depth.png": ("Completed depth (Fig. S12f)", [("completed_depth", "completed depth (m)", "turbo")]),
     "6_corrected_normals.png": ("Corrected zenith and azimuth (Fig. S12h)",
@@ -124,7 +127,8 @@ class _Layout:
 
 
 def save_stage_figures(result: "ReconstructionResult", out_dir: str | Path) -> list[Path]:
-    """Write one PNG per stage of :data:`FIGURES` into ``out_dir``; returns the paths."""
+    """Write one PNG per stage of :data:`FIGURES` (those whose maps the result holds) into ``out_dir``;
+    returns the paths."""
     import matplotlib
 
     out = Path(out_dir)
@@ -136,6 +140,8 @@ def save_stage_figures(result: "ReconstructionResult", out_dir: str | Path) -> l
     with matplotlib.rc_context(STYLE):
         layouts: dict[int, _Layout] = {}
         for name, (title, panels) in FIGURES.items():
+            if not any(key in maps or key in ("depth", "labels") for key, _, _ in panels):
+                continue                         # (the cepstrum cue has no sigma and no null test)
             images = []
             for key, label, cmap in panels:
                 a = subsample(maps[key]) if key in maps else np.full((2, 2), np.nan)

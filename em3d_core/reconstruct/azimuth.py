@@ -34,7 +34,7 @@ from em3d_core.disambiguation import (choose_family, depth_normals, reference_an
                                       resolve_azimuth)
 from em3d_core.polarization_depth import (coherent_regions, dolp_noise_floor, dolp_reliability, reference_field,
                                           solve_signed_depth)
-from em3d_core.reconstruct.cue import prior_windows
+from em3d_core.reconstruct.cue import prior_weights, prior_windows
 from em3d_core.reconstruct.grid import (bbox, bilinear_grid, cos_sin32, dolp_vector, grid_rays, segment_block_means,
                                         solve_grid, strips)
 from em3d_core.runtime import map_parallel
@@ -297,7 +297,7 @@ def joint_segment(k: int, labels: np.ndarray, aolp: np.ndarray, dolp: np.ndarray
         return seg_s, dolp_s, aolp_s, noise, dict(
             x=xs, y=ys, focal_px=f_s, n_s=cfg.surface_index.initial_ns,
             prior_rc=((cue.centres_v[gi] - off) / (b * d), (cue.centres_u[gj] - off) / (b * d)),
-            prior_log_depth=np.log(zc), prior_weight=np.full(zc.size, 1.0 / cfg.cue.cue_sigma_rel ** 2),
+            prior_log_depth=np.log(zc), prior_weight=prior_weights(cue, gi, gj, zc, cfg),
             sign_smoothness=cfg.azimuth.sign_smoothness, convexity_weight=cfg.azimuth.convexity_weight,
             contour_weight=cfg.azimuth.contour_weight, blur_px=blur, dolp_noise=noise)
 

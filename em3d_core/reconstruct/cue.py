@@ -16,17 +16,35 @@ from em3d_core.depth_cue import DepthCue, diffraction_depth, s0_sliding_sum
 from em3d_core.polarimetry import dark_level
 from em3d_core.reconstruct.grid import inside_cells
 
-__all__ = ["RESCUE_AGREE_REL", "RESCUE_BELOW_SHARE", "cue_branch", "prior_windows", "rescue_sparse_segments"]
+__all__ = ["RESCUE_AGREE_REL", "RESCUE_BELOW_SHARE", "cue_branch", "prior_windows", "prior_weights",
+           "rescue_sparse_segments"]
 
 
-def cue_branch(raw: np.ndarray, camera: Camera, *, pooled: bool, share=None
+def cue_branch(raw: np.ndarray, camera: Camera, *, pooled: bool, share=None, likelihood: bool = False
                 ) -> tuple[DepthCue, DepthCue | None, float]:
     """Stage 2: the raw depth cue and, with ``pooled``, the pooled-spectra cue; and its time (s).
     Reads only the raw frame and the camera (runs beside :func:`polarization_branch`, which takes
-    window batches handed to ``share`` once it is done: :func:`em3d_core.depth_cue.diffraction_depth`)."""
+    window batches handed to ``share`` once it is done: :func:`em3d_core.depth_cue.diffraction_depth`).
+
+    With ``likelihood`` the cue is the likelihood estimator's against the camera's PSF stack
+    (:func:`em3d_core.likelihood_cue.likelihood_depth`; no pooled cue): a frame where no window holds
+    a DH signal is an :class:`~em3d_core.errors.InputError`."""
     t0 = time.perf_counter()
     s0_sum = s0_sliding_sum(raw, dark=dark_level(raw, camera))
     eight_bit = raw.dtype == np.uint8 and camera.sensor.bit_depth > 8
+    if likelihood:
+        from em3d_core.errors import InputError
+        from em3d_core.likelihood_cue import likelihood_depth, require_dh_signal
+        from em3d_core.psf_stack import camera_psf_stack
+
+        stack = camera_psf_stack(camera)
+        if stack is None:
+            raise InputError("the likelihood cue fits the camera's PSF stack, and the camera file names none "
+                             "(write psf_stack = \"psf_stack.npz\" of `em3d psf` or `em3d psf import`, or set "
+                             "[reconstruction.cue] estimator = \"cepstrum\")", field="calibration.psf_stack")
+        cue = likelihood_depth(s0_sum, camera, stack, counts_8bit=eight_bit)
+        require_dh_signal(cue)
+        return cue, None, time.perf_counter() - t0
     cue = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit, share=share)
     # improved: a second cue from pooled spectra (fewer voids, less noise) sets each segment's level
     cue_level = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit, pool=True, share=share) if pooled else None
@@ -75,3 +93,13 @@ def prior_windows(seg: np.ndarray, cue: DepthCue, b: int, cfg: Reconstruction
     gi, gj = np.nonzero(np.isfinite(vals))
     return gi, gj, vals[gi, gj]
 
+
+
+def prior_weights(cue: DepthCue, gi: np.ndarray, gj: np.ndarray, zc: np.ndarray, cfg: Reconstruction) -> np.ndarray:
+    """Weights (1 / relative variance) of the prior windows (rows ``gi``, cols ``gj``, depths ``zc``):
+    each window's own ``(sigma_m / z)^-2`` for a likelihood cue, ``cue_sigma_rel^-2`` for all of them
+    for the cepstrum (which reports no sigma)."""
+    if cue.sigma_m is None:
+        return np.full(zc.size, 1.0 / cfg.cue.cue_sigma_rel ** 2)
+    rel = cue.sigma_m[gi, gj] / zc
+    return 1.0 / np.maximum(rel, 1e-4) ** 2

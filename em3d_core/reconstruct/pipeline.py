@@ -137,7 +137,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
 
     pol, (cue, cue_level, t_cue) = map_parallel(lambda branch: branch(), [
         polarimetry_then_cue,
-        lambda: cue_branch(raw, camera, pooled=improved and cfg.cue.cue_level_pooled, share=cue_work.append)])
+        lambda: cue_branch(raw, camera, pooled=improved and cfg.cue.cue_level_pooled, share=cue_work.append,
+                           likelihood=improved and cfg.cue.estimator == "likelihood")])
     b, shape = pol.binning, pol.dolp.shape
     rv, ru = cell_coords(cue, shape, b)
     clock.lap("polarimetry", pol.polarimetry_s)
@@ -146,7 +147,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     # 3 ------------------------------------------------------ continuity, segmentation
     seg = segment_frame(pol.signal, pol.dolp, pol.s0, pol.continuity, pol.factor, cue, camera, b, cfg,
                         improved=improved, mask=mask, edges=pol.edges)
-    if improved and cfg.cue.cue_rescue_floor > 0:
+    if improved and cfg.cue.cue_rescue_floor > 0 and cue.estimator == "cepstrum":
         cue = rescue_sparse_segments(cue, seg.regions, cfg)
     clock.lap("continuity", clock.since_lap() + pol.continuity_s)
 
@@ -195,6 +196,9 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             "raw_depth": cue.depth_m, "raw_confidence": cue.confidence, "gdolp": pol.continuity.gdolp,
             "completed_depth": completion.depth, "theta": index.theta, "phi": index.phi,
             "theta_depth": azimuth.theta_depth, "phi_depth": azimuth.phi_depth, "s0": pol.s0}
+    if cue.sigma_m is not None:
+        maps["raw_sigma_pct"] = 100 * cue.sigma_m / cue.raw_depth_m
+        maps["raw_llr"] = cue.llr
     return ReconstructionResult(
         depth=depth, confidence=nearest_cells(cue.confidence, rv, ru), normals=index.normals, labels=seg.labels,
         segments=segments, dcd=pol.continuity.dcd, continuous=pol.continuity.continuous, coverage=coverage,

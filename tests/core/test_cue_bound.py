@@ -111,17 +111,13 @@ def known_monte_carlo(z: float, feature_px: float, n: int, *, masked: bool, draw
 
 @pytest.mark.parametrize("feature_px", [1.0, 4.0])
 def test_known_bound_is_the_fisher_information_of_monte_carlo_textured_images(feature_px):
-    """Random textures on a 64 px torus, masked to the bounds' frequencies (DC and the rings below 2.5
-    bins left out): the Monte Carlo information (200 draws, ~0.4 % in sigma) is the known-texture bound."""
-    sigma_mc = known_monte_carlo(0.9, feature_px, 64, masked=True)
+    """Random textures on a 64 px torus: the Monte Carlo information (200 draws, ~0.4 % in sigma) is the
+    known-texture bound."""
+    sigma_mc = known_monte_carlo(0.9, feature_px, 64, masked=False)
     known = bounds(0.9, feature_px, window=66).known_m[0]
     assert abs(sigma_mc / known - 1) < 0.02, (sigma_mc, known)
 
 
-@pytest.mark.xfail(strict=True, reason="depth_bounds sums the known-texture information over the blind "
-                   "estimator's bins (DC and the rings below 2.5 bins left out), not over the full frequency plane "
-                   "its docstring states: a coarse texture's known bound comes out several times too large "
-                   "(15 px on the shipped stack: 1.7x; 30 px: 13-22x); reported to the lead")
 def test_known_bound_is_the_information_of_the_whole_image():
     """Unmasked textures: a coarse (12 px) texture's information lies largely in the lowest rings, which
     a known texture does not need to leave out."""
@@ -262,9 +258,6 @@ def test_bounds_do_not_depend_on_the_lobe_axis_orientation_of_an_isotropic_textu
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-4)
 
 
-@pytest.mark.xfail(strict=True, reason="texture_spectrum normalizes by np.mean over 401 samples of "
-                   "linspace(-0.5, 0.5): the endpoints count twice and the variance comes out (401/400)^2 = 1.005 "
-                   "times contrast^2 mean^2 (0.25 % on the contrast); reported to the lead")
 def test_texture_spectrum_mean_over_the_frequency_square_is_the_variance():
     n = 94
     kv = np.broadcast_to(np.fft.fftfreq(n)[:, None], (n, n))

@@ -19,12 +19,22 @@ def result(rng):
     labels = np.where(u < w / 2, 1, 2).astype(np.int32)
     maps = {"dolp": 0.3 * v / h, "aolp": np.pi * u / w, "theta_raw": 0.01 * v, "phi_raw": np.pi * (u / w - 0.5),
             "raw_depth": np.where(rng.random((h, w)) < 0.7, depth, np.nan), "raw_confidence": rng.random((h, w)),
-            "gdolp": rng.normal(0, 0.05, (h, w)), "completed_depth": depth, "theta": 0.01 * v, "phi": np.pi * u / w}
+            "gdolp": rng.normal(0, 0.05, (h, w)), "completed_depth": depth, "theta": 0.01 * v, "phi": np.pi * u / w,
+            "raw_sigma_pct": rng.random((h, w)), "raw_llr": 20 * rng.random((h, w))}
     segs = [SegmentResult(label=1, n_s=1.49, material="acrylic", pixels=int((labels == 1).sum())),
             SegmentResult(label=2, n_s=1.5, material="unknown", pixels=int((labels == 2).sum()))]
     return ReconstructionResult(depth=depth, confidence=rng.random((h, w)), normals=np.zeros((h, w, 3)),
                                 labels=labels, segments=segs, dcd=3, continuous=True, coverage=0.7,
                                 timings_s={}, maps=maps)
+
+
+def test_a_cue_without_sigma_has_no_sigma_figure(result, tmp_path):
+    """The cepstrum cue reports no sigma and no null test: their figure is left out, not drawn blank."""
+    import dataclasses
+
+    maps = {k: v for k, v in result.maps.items() if k not in ("raw_sigma_pct", "raw_llr")}
+    written = save_stage_figures(dataclasses.replace(result, maps=maps), tmp_path / "figures")
+    assert [p.name for p in written] == [n for n in FIGURES if n != "3b_cue_sigma.png"]
 
 
 def test_every_stage_figure_is_a_readable_png_of_the_layout_size(result, tmp_path):

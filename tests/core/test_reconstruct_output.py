@@ -13,7 +13,7 @@ from em3d_core.io import read_exr, read_exr_attributes
 from em3d_core.reconstruct import OUTPUT_FILES, reconstruct, save_result
 from recon_synth import plane_scene, synthetic_camera
 
-WRITTEN = {"depth.exr", "normals.exr", "result.json", "pointcloud.ply"}       # without the figures
+WRITTEN = {"depth.exr", "normals.exr", "result.json", "pointcloud.ply", "cue.npz"}       # without the figures
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +59,15 @@ def test_outputs_read_back_as_the_result(result, tmp_path):
     n = read_exr(out / "normals.exr", required=("N.X", "N.Y", "N.Z"))
     for i, c in enumerate("XYZ"):
         np.testing.assert_array_equal(n[f"N.{c}"], result.normals[..., i].astype(np.float32))
+    # the cue's windows: one entry per window, the cue's own values
+    with np.load(out / "cue.npz") as c:
+        cue = result.cue
+        assert c["depth_m"].shape == (cue.depth_m.size,) and str(c["estimator"]) == cue.estimator
+        np.testing.assert_array_equal(c["depth_m"], cue.depth_m.ravel())
+        np.testing.assert_array_equal(c["valid"], np.isfinite(c["depth_m"]))
+        np.testing.assert_array_equal(np.unique(c["v_px"]), cue.centres_v)
+        np.testing.assert_array_equal(np.unique(c["u_px"]), cue.centres_u)
+        assert {"sigma_m", "llr", "texture_snr"} <= set(c.files)
     attrs = read_exr_attributes(out / "depth.exr")
     assert attrs["em3d_method"] == "improved" and attrs["em3d_binning"] == "2"
     assert json.loads(attrs["em3d_settings"]) == json.loads(json.dumps(result.settings))
