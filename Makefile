@@ -43,6 +43,8 @@ test-all: setup
 BENCH_OUT ?= bench_out
 bench: setup
 	$(PY) -m benchmark.speed
+	$(PY) -m benchmark.cue_efficiency --out $(BENCH_OUT)/cue_efficiency.json --force
+	$(PY) -m studies.cue_bounds --out $(BENCH_OUT)/cue_bounds --force
 	$(VENV)/bin/em3d bench --suite generalization --out $(BENCH_OUT)/generalization --jobs 2 --force
 	$(VENV)/bin/em3d bench --suite generalization-holdout --out $(BENCH_OUT)/generalization-holdout --jobs 2 --force
 

@@ -177,10 +177,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmark.cue_efficiency", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a reduced grid (2 depths, 2 textures)")
     ap.add_argument("--out", type=Path, default=None, help="write the results as JSON to this file")
+    ap.add_argument("--force", action="store_true", help="overwrite --out")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
-    if args.out is not None and args.out.exists():
-        print(f"error: {args.out} exists; choose another --out", file=sys.stderr)
+    if args.out is not None and args.out.exists() and not args.force:
+        print(f"error: {args.out} exists; use --force to overwrite it", file=sys.stderr)
         return 2
     from em3d_sim.optics import build_psf_stack
 
@@ -193,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is not None:
         from em3d_core.io import write_json
 
+        args.out.parent.mkdir(parents=True, exist_ok=True)
         write_json(args.out, result)
     return 0
 

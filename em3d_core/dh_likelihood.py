@@ -48,7 +48,9 @@ from em3d_core.dh_spectra import WindowSpectra, texture_basis
 
 __all__ = ["LikelihoodSettings", "WindowFits", "fit_windows", "periodograms"]
 
-_EULER = 0.5772156649015329     # E[log P / lambda] = -gamma for an exponential periodogram bin
+_EULER = 0.5772156649015329
+#: stack depths between the chosen depth and a rival basin (:attr:`WindowFits.rival`)
+RIVAL_STEPS = 3     # E[log P / lambda] = -gamma for an exponential periodogram bin
 
 
 @dataclass(frozen=True)
@@ -82,6 +84,11 @@ class WindowFits:
     llr : log-likelihood ratio of "DH signal" against "no DH signal" (per effective bin: /nu).
     nll : the Whittle negative log-likelihood at the maximum (per effective bin).
     coarse_position : the coarse search's stack position.
+    rival : how much worse (NLL per effective bin, low frequencies) the best candidate depth more than
+        :data:`RIVAL_STEPS` stack depths away fits; small: another depth explains the window about as
+        well (inf: no such candidate).
+    fit_z : goodness of fit of the chosen model, a z-score of the deviance on the single bins (about
+        N(0, 1) where the image model holds; large where the texture is not a smooth-spectrum field).
     """
 
     position: np.ndarray
@@ -90,6 +97,8 @@ class WindowFits:
     llr: np.ndarray
     nll: np.ndarray
     coarse_position: np.ndarray
+    rival: np.ndarray
+    fit_z: np.ndarray
 
 
 def periodograms(patches: np.ndarray, spectra: WindowSpectra, *, workers: int = 1) -> np.ndarray:
@@ -239,7 +248,7 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     n_win = patches.shape[0]
     if n_win == 0:
         e = np.zeros(0)
-        return WindowFits(e, e, e, e, e, e)
+        return WindowFits(e, e, e, e, e, e, e, e)
     p = periodograms(patches, spectra, workers=workers)
     noise = (np.asarray(noise_var, dtype=np.float32)[:, None] * spectra.g_noise[None, :])
     # starts from the log of the noise-subtracted periodogram (a textureless window starts textureless)
@@ -263,8 +272,16 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     c_start = np.minimum(_smooth_fit(logs[rows][:, low], np.log(np.maximum(g_c, 1e-30)), bl, w[rows][:, low]), c_max)
     _, _, nll_c, _ = _scoring(p[rows][:, low], noise[rows][:, low], bl, c_start, lambda _s: (g_c, None), None,
                               settings.coarse_iterations, 0.0, 0.0, c_max, nb[low])
-    j = top[np.arange(n_win), np.argmin(nll_c.reshape(n_win, n_c), axis=1)]
+    nll_c = nll_c.reshape(n_win, n_c)
+    best_c = np.argmin(nll_c, axis=1)
+    j = top[np.arange(n_win), best_c]
     s0 = j.astype(np.float64)
+    # the nearest rival: the best candidate more than RIVAL_STEPS stack depths from the chosen one (a
+    # second basin: the DH's rotation nearly repeats beyond the stack's ends, a coarse texture fits
+    # several depths); its NLL above the chosen one's, per effective bin
+    far = np.abs(top - j[:, None]) > RIVAL_STEPS
+    rival = np.where(far.any(axis=1), np.min(np.where(far, nll_c, np.inf), axis=1) - nll_c[np.arange(n_win), best_c],
+                     np.inf) / spectra.dof_factor
     # the texture at the chosen depth over all bins (the low bins' fit does not extrapolate), then both
     g_0 = spectra.g_self[j]
     c_start = np.minimum(_smooth_fit(logs, np.log(np.maximum(g_0, 1e-30)), b, w), c_max)
@@ -281,10 +298,20 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     sigma_s = np.sqrt(np.maximum(nu * cov[:, 0, 0], 0.0))
     z = spectra.depth_of(s)
     sigma_z = z * z * spectra.inv_step * sigma_s
+    # goodness of fit on the single (ungrouped) bins: sum (x - 1 - log x), x = P / lambda, is ~ M gamma
+    # with variance ~ nu M (pi^2 / 6 - 1) where the model holds; a texture the model cannot describe
+    # (line spectra, edges) fits far worse, however well it picks a depth
+    single = nb == 1
+    g_fin, _ = spectra.transfer(s)
+    lam = np.exp(np.clip(c.astype(np.float32) @ b.T, -60, 60)) * g_fin + noise
+    x = (p / lam)[:, single]
+    m_single = int(single.sum())
+    dev = np.sum(x - 1.0 - np.log(np.maximum(x, 1e-30)), axis=1, dtype=np.float64)
+    fit_z = (dev - m_single * _EULER) / np.sqrt(nu * m_single * (np.pi ** 2 / 6 - 1))
     # 4. null test: no DOE, a smooth texture through an in-focus lens
     g_focus = np.broadcast_to(spectra.g_focus[None, :], p.shape)
     c0 = np.minimum(_smooth_fit(logs, np.log(spectra.g_focus)[None, :], b, w), c_max)
     _, _, nll0, _ = _scoring(p, noise, b, c0, lambda _s: (g_focus, None), None, settings.iterations, 0.0, 0.0, c_max,
                              nb)
     return WindowFits(position=s, depth_m=z, sigma_m=sigma_z, llr=(nll0 - nll) / nu, nll=nll / nu,
-                      coarse_position=s0)
+                      coarse_position=s0, rival=rival, fit_z=fit_z)

@@ -3,8 +3,8 @@ camera's PSF stack (:func:`em3d_core.dh_likelihood.fit_windows`), with its sigma
 the same window grid as the cepstrum cue (:mod:`em3d_core.depth_cue`).
 
 A window is valid (has a depth) when its null test passes (``llr > CueSettings.llr_threshold``: the
-DH pair is there) and its depth lies inside the stack's range, away from the stack's two end depths
-(where the estimate is clamped). A frame without any valid window has no DH signal:
+DH pair is there) and its depth lies inside the calibrated range (``[calibration]`` depths), away
+from the stack's margin depths beyond it (where the estimates of windows that hold little collect). A frame without any valid window has no DH signal:
 :func:`require_dh_signal` says so.
 """
 from __future__ import annotations
@@ -69,7 +69,7 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
     spectra = window_spectra(stack, win, taper_alpha=cfg.likelihood_taper, max_freq=MAX_FREQ, group_above=GROUP_ABOVE)
     gain = sensor.gain_e_per_count * (sensor.max_count / 255.0 if counts_8bit else 1.0)
     n = gv * gu
-    fields = ("position", "depth_m", "sigma_m", "llr")
+    fields = ("position", "depth_m", "sigma_m", "llr", "rival", "fit_z")
     out = {f: np.full(n, np.nan) for f in fields}
     if n:
         view = np.lib.stride_tricks.sliding_window_view(img, (win, win))
@@ -90,7 +90,11 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
     raw = out["depth_m"].reshape(gv, gu)
     llr = out["llr"].reshape(gv, gu)
     sigma = out["sigma_m"].reshape(gv, gu)
-    inside = (pos > 0.5) & (pos < spectra.n_depths - 1.5)           # not clamped at the stack's ends
+    # inside the calibrated range (the stack's margin depths beyond it attract the estimates of windows
+    # that hold little: far walls read 0.497 m on the generalization suite), and not clamped at an end
+    cal = camera.calibration
+    lo, hi = (cal.z_min_m, cal.z_max_m) if cal is not None else (-np.inf, np.inf)
+    inside = (pos > 0.5) & (pos < spectra.n_depths - 1.5) & (raw >= lo) & (raw <= hi)
     ok = inside & (llr > cfg.llr_threshold) & np.isfinite(sigma)
     snr = texture_snr_grid(img, sv, su, win, gain_e_per_count=gain, read_noise_e=sensor.read_noise_e) if n \
         else np.zeros((gv, gu))

@@ -61,6 +61,7 @@ def reconstruct(raw: Path, camera_path: Path, out_dir: Path, mask_path: Path | N
     import numpy as np
 
     from em3d_core.camera import load_camera
+    from em3d_core.errors import InputError
     from em3d_core.io import prepare_out_dir, read_raw
     from em3d_core.runtime import retain_freed_memory
 
@@ -72,8 +73,15 @@ def reconstruct(raw: Path, camera_path: Path, out_dir: Path, mask_path: Path | N
     check_frame(frame, cam, path=str(raw))              # before anything is created on disk
     retain_freed_memory()                                 # full-grid temporaries reuse mapped pages
     mask = _read_mask(mask_path) if mask_path is not None else None
+    created = not out_dir.exists()
     prepare_out_dir(out_dir, list(OUTPUT_FILES), force=force)
-    result = run_reconstruct(frame, cam, mask=mask, method=method, progress=progress)
+    try:
+        result = run_reconstruct(frame, cam, mask=mask, method=method, progress=progress)
+    except InputError:
+        # a frame the reconstruction refuses (no DH signal): no output, and no folder left behind
+        if created and out_dir.is_dir() and not any(out_dir.iterdir()):
+            out_dir.rmdir()
+        raise
     summary = save_result(result, out_dir, force=True, figures=not no_figures,
                           extra={"inputs": {"raw": str(raw), "camera": str(camera_path),
                                             "mask": str(mask_path) if mask_path else None}})

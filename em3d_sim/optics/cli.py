@@ -110,11 +110,15 @@ def psf(ctx: click.Context, preset: str | None, camera_path: str | None, out: st
 
     t = time.perf_counter()
     bar.set_postfix_str("files")
-    cam_out = dataclasses.replace(cam, calibration=cal)
+    # the camera file names its stack (the likelihood depth cue fits it), beside it
+    cam_out = dataclasses.replace(cam, calibration=dataclasses.replace(cal, psf_stack="psf_stack.npz"))
     save_camera(cam_out, out_dir / "camera.toml", header=PRESET_HEADER if preset else "")
     stack.save(out_dir / "psf_stack.npz")
     if update_preset:
-        save_camera(cam_out, PRESET_DIR / f"{preset}.toml", header=PRESET_HEADER)
+        shipped = f"{preset}.psf_stack.npz"            # float32: the preset's copy, 4 MB
+        dataclasses.replace(stack, psf=stack.psf.astype(np.float32)).save(PRESET_DIR / shipped)
+        save_camera(dataclasses.replace(cam, calibration=dataclasses.replace(cal, psf_stack=shipped)),
+                    PRESET_DIR / f"{preset}.toml", header=PRESET_HEADER)
     bar.update()
 
     bar.set_postfix_str("figures")

@@ -337,3 +337,55 @@ def test_simulated_box_ridge_keeps_both_faces_azimuths(tmp_path, psf_stack):
     # the simulator's diffuse_polarized BSDF is Eq. 2: its noiseless DoLP holds the box's ior
     box = next(o for o in m["objects"] if o["name"] == "box")
     assert box["n_s_dolp"] == pytest.approx(1.56, abs=0.003), box
+
+
+def _likelihood_camera(cam):
+    import dataclasses
+
+    rec = cam.reconstruction
+    return dataclasses.replace(cam, reconstruction=dataclasses.replace(
+        rec, cue=dataclasses.replace(rec.cue, estimator="likelihood")))
+
+
+@pytest.mark.parametrize("scene", sorted(SIM_SCENES))
+def test_simulated_scene_with_the_likelihood_cue(simulated, scene, tmp_path):
+    """The improved method on the likelihood cue (the camera's PSF stack): the same depth bound as the
+    cepstrum's, and its cue's windows lie within 4 of their own sigmas of the truth at their centres
+    (95 % of them: a window on an object's edge sees two depths)."""
+    from em3d_core.camera import load_camera
+    from em3d_core.io import read_exr, read_raw
+    from em3d_core.metrics import score
+
+    d = simulated[scene]
+    cam = _likelihood_camera(load_camera(d / "sim" / "camera.toml"))
+    res = reconstruct(read_raw(d / "sim" / "raw.png"), cam, method="improved")
+    assert res.cue.estimator == "likelihood" and res.cue.valid.mean() > 0.5
+    save_result(res, tmp_path / "rec", figures=False)
+    m = score(tmp_path / "rec", d / "sim")
+    assert m["depth"]["completeness"] > 0.95
+    assert m["depth"]["normalized_error"] < 0.015, m["depth"]
+    z = read_exr(d / "sim" / "truth.exr", required=("Z",))["Z"]
+    with np.load(tmp_path / "rec" / "cue.npz") as c:
+        ok = c["valid"]
+        zt = z[np.rint(c["v_px"][ok]).astype(int), np.rint(c["u_px"][ok]).astype(int)]
+        zscore = (c["depth_m"][ok] - zt) / c["sigma_m"][ok]
+    assert np.mean(np.abs(zscore) < 4) > 0.95, np.sort(np.abs(zscore))[-5:]
+
+
+def test_cli_frame_without_a_dh_signal_gets_no_depth(simulated, tmp_path):
+    """A grey frame with sensor noise through the likelihood cue: exit 2, one line saying that the frame
+    holds no double-helix signal, and no output."""
+    from em3d_core.camera import load_camera, save_camera
+    from em3d_core.io import read_raw
+
+    d = simulated["cylinder"]
+    cam = _likelihood_camera(load_camera(d / "sim" / "camera.toml"))
+    save_camera(cam, tmp_path / "camera.toml")
+    h, w = read_raw(d / "sim" / "raw.png").shape
+    rng = np.random.default_rng(1)
+    write_raw_png(tmp_path / "grey.png", np.clip(rng.poisson(1500, (h, w)), 0, 4095).astype(np.uint16))
+    r = _run(["reconstruct", str(tmp_path / "grey.png"), "--camera", str(tmp_path / "camera.toml"),
+              "--out", str(tmp_path / "o"), "--no-progress"])
+    assert r.exit_code == 2, r.output
+    assert "no double-helix signal" in r.output and len(r.output.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()

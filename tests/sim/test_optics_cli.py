@@ -22,6 +22,7 @@ def test_psf_command_writes_stack_camera_report_figures(tmp_path, psf_stack):
     np.testing.assert_array_equal(st.psf, psf_stack.psf)          # the cached stack, unchanged
     np.testing.assert_allclose(st.psf.sum(axis=(1, 2)), 1.0)
     cam = load_camera(out / "camera.toml")
+    assert cam.calibration.psf_stack == str((out / "psf_stack.npz").resolve())   # named, beside it
     assert cam.calibration is not None
     rep = json.loads((out / "psf_report.json").read_text())
     assert rep["cache_hit"] and rep["cache_key"] == psf_stack.key

@@ -1,0 +1,29 @@
+"""The short version of ``python -m benchmark.cue_efficiency`` (issue 14's checks): on planes of fine
+texture through the preset's PSF stack and the simulator's sensor, the likelihood cue's windows are
+valid, scatter within 1.5x the blind (Whittle, leakage included) bound with honest sigmas, and the
+frames without a DH signal are voids."""
+from __future__ import annotations
+
+import pytest
+
+from benchmark.cue_efficiency import QUICK, run
+from em3d_core.camera import preset_camera
+
+
+@pytest.fixture(scope="module")
+def result(psf_stack):
+    return run(QUICK, preset_camera("em3d-prototype"), psf_stack, progress=False)
+
+
+def test_planes_reach_the_bound_with_honest_sigma(result):
+    for r in result["planes"]:
+        assert r["coverage"] >= 0.8, r
+        assert r["ratio"] <= 1.5, r                       # SD / blind bound
+        assert 0.6 <= r["zscore_sd"] <= 1.4, r            # 25 windows: the z-score SD's own spread is ~0.15
+        assert r["known_pct"] < r["blind_periodic_pct"] < r["blind_pct"]
+
+
+def test_frames_without_a_dh_signal_are_voids(result):
+    assert {r["frame"] for r in result["null"]} == set(QUICK.null_frames)
+    for r in result["null"]:
+        assert r["void_share"] == 1.0, r
