@@ -3,8 +3,9 @@ camera's PSF stack (:func:`em3d_core.dh_likelihood.fit_windows`), with its sigma
 the same window grid as the cepstrum cue (:mod:`em3d_core.depth_cue`).
 
 A window is valid (has a depth) when its null test passes (``llr > CueSettings.llr_threshold``: the
-DH pair is there) and its depth lies inside the calibrated range (``[calibration]`` depths), away
-from the stack's margin depths beyond it (where the estimates of windows that hold little collect). A frame without any valid window has no DH signal:
+DH pair is there) and its depth lies within 3 sigma of the calibrated range (``[calibration]``
+depths), away from the stack's margin depths beyond it (where the estimates of windows that hold
+little collect). A frame without any valid window has no DH signal:
 :func:`require_dh_signal` says so.
 """
 from __future__ import annotations
@@ -94,7 +95,8 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
     # that hold little: far walls read 0.497 m on the generalization suite), and not clamped at an end
     cal = camera.calibration
     lo, hi = (cal.z_min_m, cal.z_max_m) if cal is not None else (-np.inf, np.inf)
-    inside = (pos > 0.5) & (pos < spectra.n_depths - 1.5) & (raw >= lo) & (raw <= hi)
+    reach = 3.0 * np.nan_to_num(sigma, nan=0.0)          # (a plane at the range's end stays whole)
+    inside = (pos > 0.5) & (pos < spectra.n_depths - 1.5) & (raw + reach >= lo) & (raw - reach <= hi)
     ok = inside & (llr > cfg.llr_threshold) & np.isfinite(sigma)
     snr = texture_snr_grid(img, sv, su, win, gain_e_per_count=gain, read_noise_e=sensor.read_noise_e) if n \
         else np.zeros((gv, gu))
