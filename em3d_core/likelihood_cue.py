@@ -86,7 +86,12 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
             for f in fields:
                 out[f][a:b] = getattr(fit, f)
 
-        map_parallel(chunk, range(0, n, _CHUNK), threads=None if workers is None or workers < 0 else workers)
+        from threadpoolctl import threadpool_limits
+
+        # one BLAS thread per batch: the batches run on every core already, and OpenBLAS's own threads on
+        # top of them cost 2.7x on a full frame (2 cores: 2.18 s against 0.82 s)
+        with threadpool_limits(limits=1, user_api="blas"):
+            map_parallel(chunk, range(0, n, _CHUNK), threads=None if workers is None or workers < 0 else workers)
     pos = out["position"].reshape(gv, gu)
     raw = out["depth_m"].reshape(gv, gu)
     llr = out["llr"].reshape(gv, gu)
