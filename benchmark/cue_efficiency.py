@@ -45,10 +45,12 @@ class EfficiencySettings:
     fill: float = 0.5
     seed: int = 14
     null_frames: tuple[str, ...] = ("grey", "sharp_fine", "sharp_coarse", "brick", "grass", "gravel")
+    slopes_deg: tuple[float, ...] = (0.0, 30.0, 60.0)
+    slope_depth_m: float = 0.6
 
 
 QUICK = EfficiencySettings(depths_m=(0.6, 1.0), features_px=(1.0, 4.0), contrasts=(0.3,), windows=5,
-                           null_frames=("grey", "sharp_fine", "brick"))
+                           null_frames=("grey", "sharp_fine", "brick"), slopes_deg=(60.0,))
 
 
 def frame_px(camera: Camera, windows: int) -> int:
@@ -90,6 +92,47 @@ def plane_frame(stack: PSFStack, camera: Camera, z_m: float, tex: TextureModel, 
     t = gaussian_texture(rng, size + 2 * pad, tex)
     blurred = fft_convolve_same(t[None], kernel)[0][pad:pad + size, pad:pad + size]
     return expose_counts(np.asarray(blurred, dtype=np.float64), camera, rng)
+
+
+def slanted_frame(stack: PSFStack, camera: Camera, z_m: float, tilt_deg: float, tex: TextureModel, size: int,
+                  rng: np.random.Generator, *, layers: int = 128) -> tuple[np.ndarray, np.ndarray]:
+    """Raw frame (size, size) of a textured plane through the window's centre at ``z_m``, turned by
+    ``tilt_deg`` about the vertical axis (depth grows with u), and its depth map (m) on the frame.
+
+    The plane ``Z = z_m + X tan(tilt)`` in the camera frame has ``1 / Z = (1 - x tan(tilt)) / z_m``
+    (x = (u - u0) / f): linear in x, so a window's mean 1/z is its centre's. Imaged by the simulator's
+    occlusion-aware depth layers (:func:`em3d_sim.imaging.layered_imaging`, ``layers`` uniform in 1/z);
+    the texture is uniform in the image (not foreshortened).
+    """
+    from em3d_sim.imaging import layered_imaging
+
+    pad = stack.psf.shape[1]
+    n = size + 2 * pad
+    x = (np.arange(n) - (n - 1) / 2) / camera.focal_px
+    z_row = z_m / (1.0 - x * np.tan(np.radians(tilt_deg)))
+    z = np.broadcast_to(z_row[None, :], (n, n))
+    t = gaussian_texture(rng, n, tex)
+    blurred = layered_imaging(t[None], np.ascontiguousarray(z), stack, n_layers=layers)[0]
+    return (expose_counts(np.asarray(blurred[pad:pad + size, pad:pad + size], dtype=np.float64), camera, rng),
+            np.ascontiguousarray(z[pad:pad + size, pad:pad + size]))
+
+
+def slope_case(stack: PSFStack, camera: Camera, z_m: float, tilt_deg: float, tex: TextureModel,
+               settings: EfficiencySettings, rng: np.random.Generator) -> dict:
+    """Median and SD of the accepted windows' depth error (mm) against the depth at their centres, on a
+    slanted plane (:func:`slanted_frame`)."""
+    size = frame_px(camera, settings.windows)
+    raw, z = slanted_frame(stack, camera, z_m, tilt_deg, tex, size, rng)
+    cue = _fit(raw, camera, stack)
+    ok = cue.valid
+    iu = np.clip(np.rint(cue.centres_u).astype(int), 0, size - 1)
+    truth = np.broadcast_to(z[0, iu][None, :], ok.shape)
+    err = 1000 * (cue.depth_m[ok] - truth[ok])
+    n = int(ok.sum())
+    return {"z_m": z_m, "tilt_deg": tilt_deg, "feature_px": tex.feature_px, "contrast": tex.contrast,
+            "valid": n, "coverage": n / ok.size, "bias_median_mm": float(np.median(err)) if n else float("nan"),
+            "sd_mm": float(np.std(err)) if n > 1 else float("nan"),
+            "sigma_median_mm": 1000 * float(np.median(cue.sigma_m[ok])) if n else float("nan")}
 
 
 def null_frame(name: str, camera: Camera, size: int, mean: float, rng: np.random.Generator) -> np.ndarray:
@@ -155,7 +198,9 @@ def run(settings: EfficiencySettings, camera: Camera, stack: PSFStack, *, progre
         cue = _fit(null_frame(name, camera, size, mean, rng), camera, stack)
         null.append({"frame": name, "windows": int(cue.depth_m.size), "valid": int(cue.valid.sum()),
                      "void_share": 1.0 - float(cue.valid.mean()), "llr_max": float(np.nanmax(cue.llr))})
-    return {"planes": planes, "null": null, "settings": asdict(settings), "stack_key": stack.key}
+    slopes = [slope_case(stack, camera, settings.slope_depth_m, a, TextureModel(4.0, 0.3, mean), settings, rng)
+              for a in settings.slopes_deg]
+    return {"planes": planes, "null": null, "slopes": slopes, "settings": asdict(settings), "stack_key": stack.key}
 
 
 def format_table(result: dict) -> str:
@@ -170,6 +215,11 @@ def format_table(result: dict) -> str:
     lines.append("null frames (no DH signal): share of voids, largest llr")
     for r in result["null"]:
         lines.append(f"  {r['frame']:14s} voids {100 * r['void_share']:5.1f} % of {r['windows']}, llr max {r['llr_max']:.1f}")
+    lines.append("")
+    lines.append("slanted planes (4 px texture, contrast 0.3): error against the depth at each window's centre")
+    for r in result.get("slopes", []):
+        lines.append(f"  {r['z_m']:.2f} m, tilt {r['tilt_deg']:4.0f} deg: coverage {r['coverage']:.2f}, median bias "
+                     f"{r['bias_median_mm']:+.3f} mm, SD {r['sd_mm']:.3f} mm (sigma {r['sigma_median_mm']:.3f} mm)")
     return "\n".join(lines)
 
 

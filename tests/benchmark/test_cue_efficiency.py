@@ -27,3 +27,13 @@ def test_frames_without_a_dh_signal_are_voids(result):
     assert {r["frame"] for r in result["null"]} == set(QUICK.null_frames)
     for r in result["null"]:
         assert r["void_share"] == 1.0, r
+
+
+def test_slanted_plane_is_unbiased_within_its_scatter(result):
+    """A plane turned by 60 deg at 0.6 m: the windows' median error against the depth at their centres
+    is within 3 standard errors of zero (a slope bias of the size the cepstrum has, 1-2 mm on the S18
+    boxes' faces, would stand far outside)."""
+    (r,) = result["slopes"]
+    assert r["coverage"] >= 0.8, r
+    se = 1.25 * r["sd_mm"] / r["valid"] ** 0.5                  # the median's standard error
+    assert abs(r["bias_median_mm"]) < 3 * se and se < 0.6, r
