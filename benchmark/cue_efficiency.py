@@ -159,6 +159,21 @@ def _fit(raw: np.ndarray, camera: Camera, stack: PSFStack):
     return likelihood_depth(s0_sliding_sum(raw), camera, stack)
 
 
+def overlap_factor(camera: Camera) -> float:
+    """Variance inflation of a mean over the grid of overlapping cue windows of the likelihood cue
+    (1 = independent): two windows ``s`` apart share the periodogram's fluctuations like the squared
+    overlap of their tapers, ``rho(s) = (sum w(t) w(t + s) / sum w(t)^2)^2`` (Welch's correlation of
+    overlapping periodograms), and over a 2-D grid the factor is ``(sum_k rho(k stride))^2``."""
+    from em3d_core.dh_spectra import taper_2d
+
+    cue = camera.reconstruction.cue
+    w = taper_2d(cue.window_px, cue.likelihood_taper)[cue.window_px // 2]
+    e = float(np.sum(w * w))
+    total = sum((float(np.sum(w[:w.size - s] * w[s:])) / e) ** 2 if s < w.size else 0.0
+                for s in (abs(k) * cue.stride_px for k in range(-4, 5)))
+    return total ** 2
+
+
 def plane_case(stack: PSFStack, camera: Camera, z_m: float, tex: TextureModel, settings: EfficiencySettings,
                rng: np.random.Generator) -> dict:
     """The statistics of one plane (see the module notes); errors and sigmas in % of z."""
@@ -173,6 +188,11 @@ def plane_case(stack: PSFStack, camera: Camera, z_m: float, tex: TextureModel, s
     blind, known = float(bounds.blind_m[0]) / z_m, float(bounds.known_m[0]) / z_m
     n = int(ok.sum())
     sd = float(np.std(err)) if n > 1 else float("nan")
+    # the sigma-weighted mean over the plane's windows, and its predicted sigma (the windows overlap)
+    wts = 1.0 / sig ** 2
+    pooled = float(np.sum(wts * err) / np.sum(wts)) if n else float("nan")
+    pooled_sigma = float(np.sqrt(overlap_factor(camera) / np.sum(wts))) if n else float("nan")
+    pooled_bound = blind * float(np.sqrt(overlap_factor(camera) / n)) if n else float("nan")
     return {"z_m": z_m, "feature_px": tex.feature_px, "contrast": tex.contrast, "windows": int(ok.size),
             "valid": n, "coverage": n / ok.size, "sd_pct": 100 * sd,
             "bias_pct": 100 * float(np.median(err)) if n else float("nan"),
@@ -180,7 +200,9 @@ def plane_case(stack: PSFStack, camera: Camera, z_m: float, tex: TextureModel, s
             "blind_pct": 100 * blind, "blind_periodic_pct": 100 * float(bounds.blind_periodic_m[0]) / z_m,
             "known_pct": 100 * known, "ratio": sd / blind if n > 1 else float("nan"),
             "zscore_sd": float(np.std(err / sig)) if n > 1 else float("nan"),
-            "max_error_pct": 100 * float(np.max(np.abs(err))) if n else float("nan")}
+            "max_error_pct": 100 * float(np.max(np.abs(err))) if n else float("nan"),
+            "pooled_error_pct": 100 * pooled, "pooled_sigma_pct": 100 * pooled_sigma,
+            "pooled_bound_pct": 100 * pooled_bound}
 
 
 def run(settings: EfficiencySettings, camera: Camera, stack: PSFStack, *, progress: bool = True) -> dict:
@@ -211,6 +233,14 @@ def format_table(result: dict) -> str:
         lines.append(f"{r['z_m']:5.2f} {r['feature_px']:4.0f} {r['contrast']:4.2f} | {r['coverage']:4.2f} "
                      f"{r['sd_pct']:7.3f} {r['bias_pct']:+7.3f} {r['blind_pct']:7.3f} {r['known_pct']:7.4f} "
                      f"{r['ratio']:6.2f} {r['zscore_sd']:5.2f}")
+    lines.append("")
+    lines.append("pooled over each plane's valid windows (sigma-weighted mean; its predicted sigma counts the overlap)")
+    lines.append(f"{'z m':>5} {'feat':>4} {'con':>4} | {'error %':>8} {'sigma %':>8} {'z':>6} {'bound %':>8}")
+    for r in result["planes"]:
+        if r["valid"] > 1:
+            lines.append(f"{r['z_m']:5.2f} {r['feature_px']:4.0f} {r['contrast']:4.2f} | {r['pooled_error_pct']:+8.4f} "
+                         f"{r['pooled_sigma_pct']:8.4f} {r['pooled_error_pct'] / r['pooled_sigma_pct']:+6.2f} "
+                         f"{r['pooled_bound_pct']:8.4f}")
     lines.append("")
     lines.append("null frames (no DH signal): share of voids, largest llr")
     for r in result["null"]:

@@ -37,3 +37,11 @@ def test_slanted_plane_is_unbiased_within_its_scatter(result):
     assert r["coverage"] >= 0.8, r
     se = 1.25 * r["sd_mm"] / r["valid"] ** 0.5                  # the median's standard error
     assert abs(r["bias_median_mm"]) < 3 * se and se < 0.6, r
+
+
+def test_pooled_plane_is_within_its_predicted_sigma(result):
+    """Each plane's sigma-weighted mean over its windows lies within 3 of its predicted sigmas (the
+    windows' overlap counted) of the truth, and that sigma is within 2x the bound pooled alike."""
+    for r in result["planes"]:
+        assert abs(r["pooled_error_pct"]) < 3 * r["pooled_sigma_pct"], r
+        assert r["pooled_sigma_pct"] < 2 * r["pooled_bound_pct"], r
