@@ -27,7 +27,7 @@ FIGURES = {
     "2_raw_normals.png": ("Raw zenith and azimuth from polarization only (Fig. S12c)",
                           [("theta_raw", "raw zenith (rad), n_s assumed", "magma"), ("phi_raw", "raw azimuth (rad)", "twilight")]),
     "3_raw_depth.png": ("Diffraction depth cue (Fig. S12d)", [("raw_depth", "raw depth (m), voids blank", "turbo"),
-                                                             ("raw_confidence", "cepstrum confidence", "gray")]),
+                                                             ("raw_confidence", "cue confidence", "gray")]),
     "3b_cue_sigma.png": ("Likelihood depth cue: uncertainty and null test", [
         ("raw_sigma_pct", "sigma / depth (%), every window", "viridis"),
         ("raw_llr", "null-test log-likelihood ratio", "magma")]),
