@@ -48,7 +48,8 @@ class ReconstructionResult:
     Attributes
     ----------
     depth : (h, w) float64, metres, NaN where none (working grid).
-    confidence : (h, w) cepstrum confidence of the nearest depth-cue window.
+    confidence : (h, w) confidence of the nearest depth-cue window (the cepstrum's, or the likelihood
+        cue's llr / (llr + llr_threshold)).
     normals : (h, w, 3) unit normals toward the camera (NaN where none).
     labels : (h, w) int32 segments (0 = none).
     segments : per-segment results.
