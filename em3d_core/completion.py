@@ -41,13 +41,16 @@ def fill_voids(values: np.ndarray, region: np.ndarray, *, max_iter: int = 10000)
     return z
 
 
-def masked_gaussian(values: np.ndarray, region: np.ndarray, sigma: float) -> np.ndarray:
-    """Gaussian smoothing inside ``region`` only (normalized convolution); NaN outside."""
+def masked_gaussian(values: np.ndarray, region: np.ndarray, sigma: float,
+                    weights: np.ndarray | None = None) -> np.ndarray:
+    """Gaussian smoothing inside ``region`` only (normalized convolution, each cell weighted by
+    ``weights`` where given: e.g. 1 / variance); NaN outside."""
     ok = region & np.isfinite(values)
     if sigma <= 0:
         return np.where(ok, values, np.nan)
-    s = ndimage.gaussian_filter(np.where(ok, values, 0.0), sigma, mode="nearest")
-    c = ndimage.gaussian_filter(ok.astype(float), sigma, mode="nearest")
+    w = ok.astype(float) if weights is None else np.where(ok, np.nan_to_num(weights), 0.0)
+    s = ndimage.gaussian_filter(np.where(ok, values, 0.0) * w, sigma, mode="nearest")
+    c = ndimage.gaussian_filter(w, sigma, mode="nearest")
     with np.errstate(invalid="ignore", divide="ignore"):
         out = s / c
     return np.where(ok, out, np.nan)
@@ -174,6 +177,15 @@ def _nanmedian0(stack: np.ndarray) -> np.ndarray:
         return np.where(cnt > 0, (lo + hi) / 2, np.nan)
 
 
-def complete_depth(values: np.ndarray, region: np.ndarray, *, sigma: float = 1.0) -> np.ndarray:
-    """Void filling then Gaussian smoothing, both inside ``region`` (coarse depth-cue grid)."""
-    return masked_gaussian(fill_voids(values, region), region, sigma)
+def complete_depth(values: np.ndarray, region: np.ndarray, *, sigma: float = 1.0,
+                   weights: np.ndarray | None = None) -> np.ndarray:
+    """Void filling then Gaussian smoothing, both inside ``region`` (coarse depth-cue grid).
+
+    ``weights`` (e.g. each window's 1 / sigma^2): the smoothing's weight of each measured cell; the
+    filled voids weigh the measured cells' mean weight."""
+    filled = fill_voids(values, region)
+    if weights is not None:
+        measured = region & np.isfinite(values) & np.isfinite(weights)
+        mean_w = float(np.mean(weights[measured])) if measured.any() else 1.0
+        weights = np.where(measured, weights, mean_w)
+    return masked_gaussian(filled, region, sigma, weights)

@@ -68,7 +68,9 @@ def _complete_one(k: int, completed: np.ndarray, labels: np.ndarray, region_cell
         top = cue.confidence >= 0.85 * np.max(cue.confidence[cand])
         completed[seg] = float(np.median(cue.raw_depth_m[cand & top]))
         return 0
-    filled = complete_depth(vals, region_cells, sigma=cfg.completion.completion_sigma_px)
+    # the likelihood cue's windows weigh 1 / sigma^2 in the smoothing (the cepstrum's alike)
+    weights = 1.0 / np.square(cue.sigma_m) if improved and cue.sigma_m is not None else None
+    filled = complete_depth(vals, region_cells, sigma=cfg.completion.completion_sigma_px, weights=weights)
     # extend beyond the segment's cells (nearest) so that interpolation at its border stays its own
     ok = np.isfinite(filled)
     _, (iy, ix) = ndimage.distance_transform_edt(~ok, return_indices=True)

@@ -104,3 +104,25 @@ def test_median_inplace_is_np_median(rng, dtype, n):
     z = x.copy()
     median_inplace(z)
     np.testing.assert_array_equal(np.sort(z), np.sort(x))
+
+
+def test_weighted_smoothing_is_the_weighted_mean():
+    """With weights, the normalized convolution is the weighted mean: on a constant-weight region it is
+    the unweighted smoothing, and a cell of 100x the weight pulls its neighbourhood to its value."""
+    from em3d_core.completion import complete_depth, masked_gaussian
+
+    rng = np.random.default_rng(0)
+    v = 1.0 + 0.01 * rng.standard_normal((9, 9))
+    region = np.ones((9, 9), bool)
+    np.testing.assert_allclose(masked_gaussian(v, region, 1.5, np.full((9, 9), 7.0)), masked_gaussian(v, region, 1.5))
+    w = np.ones((9, 9))
+    v2 = v.copy()
+    v2[4, 4], w[4, 4] = 2.0, 100.0
+    out = masked_gaussian(v2, region, 1.0, w)
+    plain = masked_gaussian(v2, region, 1.0)
+    assert out[4, 4] > 1.9 > plain[4, 4] and out[4, 5] > plain[4, 5]
+    # a void takes the measured cells' mean weight: the same as an unweighted fill on equal weights
+    v3 = v.copy()
+    v3[2, 2] = np.nan
+    np.testing.assert_allclose(complete_depth(v3, region, sigma=1.0, weights=np.full((9, 9), 3.0)),
+                               complete_depth(v3, region, sigma=1.0))
