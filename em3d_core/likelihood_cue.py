@@ -102,7 +102,7 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
     lo, hi = (cal.z_min_m, cal.z_max_m) if cal is not None else (-np.inf, np.inf)
     reach = 3.0 * np.nan_to_num(sigma, nan=0.0)          # (a plane at the range's end stays whole)
     inside = (pos > 0.5) & (pos < spectra.n_depths - 1.5) & (raw + reach >= lo) & (raw - reach <= hi)
-    ok = inside & (llr > cfg.llr_threshold) & np.isfinite(sigma)
+    ok = inside & (llr > cfg.llr_threshold) & np.isfinite(sigma) & (sigma > 0)
     snr = texture_snr_grid(img, sv, su, win, gain_e_per_count=gain, read_noise_e=sensor.read_noise_e) if n \
         else np.zeros((gv, gu))
     conf = np.clip(np.where(llr > 0, llr / (llr + cfg.llr_threshold), 0.0), 0.0, 1.0)

@@ -69,7 +69,10 @@ def _complete_one(k: int, completed: np.ndarray, labels: np.ndarray, region_cell
         completed[seg] = float(np.median(cue.raw_depth_m[cand & top]))
         return 0
     # the likelihood cue's windows weigh 1 / sigma^2 in the smoothing (the cepstrum's alike)
-    weights = 1.0 / np.square(cue.sigma_m) if improved and cue.sigma_m is not None else None
+    weights = None
+    if improved and cue.sigma_m is not None:
+        with np.errstate(invalid="ignore"):
+            weights = 1.0 / np.square(np.maximum(cue.sigma_m, 1e-4 * cue.raw_depth_m))
     filled = complete_depth(vals, region_cells, sigma=cfg.completion.completion_sigma_px, weights=weights)
     # extend beyond the segment's cells (nearest) so that interpolation at its border stays its own
     ok = np.isfinite(filled)
