@@ -253,7 +253,7 @@ class CueSettings:
     likelihood_taper: float = 0.25       # likelihood: Tukey fraction of the window taper (0: none, 1: Hann)
 
     def validate(self, where: str) -> None:
-        _nonneg(self, where, "confidence_threshold", "min_texture_snr")
+        _nonneg(self, where, "confidence_threshold", "min_texture_snr", "llr_threshold")
         _positive(self, where, "window_px", "stride_px", "ring_min_factor", "ring_max_factor", "cepstrum_smooth_px",
                   "cue_sigma_rel")
         if self.ring_max_factor <= self.ring_min_factor:

@@ -32,6 +32,9 @@ def test_toml_round_trip(tmp_path):
     (lambda d: d["reconstruction"]["surface_index"].__setitem__("ns_min", 1.6), "reconstruction.surface_index.initial_ns"),
     (lambda d: d["reconstruction"]["cue"].__setitem__("windows_px", 64), "reconstruction.cue.windows_px"),
     (lambda d: d["reconstruction"].__setitem__("cue", 3), "reconstruction.cue"),
+    (lambda d: d["reconstruction"]["cue"].__setitem__("estimator", "ml"), "reconstruction.cue.estimator"),
+    (lambda d: d["reconstruction"]["cue"].__setitem__("llr_threshold", -1.0), "reconstruction.cue.llr_threshold"),
+    (lambda d: d["reconstruction"]["cue"].__setitem__("likelihood_taper", 1.5), "reconstruction.cue.likelihood_taper"),
 ])
 def test_bad_fields_name_file_and_field(tmp_path, mutate, field):
     d = camera_to_dict(preset_camera("em3d-prototype"))
