@@ -21,21 +21,21 @@ and the true depth whitens ``P / G_z``.
 
 Steps, batched over windows (no per-window Python loops):
 
-1. *Coarse*: log-periodogram regression (``log P + gamma = log G_z + B c`` in least squares, each bin
-   weighted by the squared share of signal in it, from a smooth fit of the whole spectrum) at every
-   stack depth and half-way between: its residual sum of squares for all windows and depths is a few
-   matrix products (:func:`_coarse`). It sees only ``|k| <= coarse_max_freq``, where the likelihood
-   varies slowly enough from one stack depth to the next.
+1. *Coarse*: every stack depth ranked by a log-spectrum regression (``log(P - noise) = log G_z + B c``
+   in weighted least squares, each bin weighted by its squared share of signal: a few matrix products
+   for all windows and depths, :func:`_coarse_rss`), then the Whittle likelihood, profiled over the
+   texture, compared at the best ``coarse_candidates`` depths. It sees only ``|k| <= coarse_max_freq``,
+   where the likelihood changes slowly enough from one stack depth to the next.
 2. *Refinement*: Fisher scoring of the exact Whittle likelihood (noise included, all bins) in the
    stack position s and c, from the coarse minimum.
 3. *Uncertainty*: ``sigma_s^2 = nu [F^-1]_ss`` with F the Fisher information at the estimate (the
    texture nuisance profiled out: the blind bound at the estimated spectrum) and ``nu`` the taper's
    correlation of neighbouring bins (:attr:`~em3d_core.dh_spectra.WindowSpectra.dof_factor`);
    ``sigma_z = z^2 sigma_(1/z)``.
-4. *Null test*: the same window explained without the DOE -- the smooth texture spectrum seen through
-   an in-focus lens (``lambda_0 = exp(B_0 c_0) G_focus + sigma2 G_n``, with one more radial term so that
-   any smooth blur is absorbed) -- and ``llr = (NLL_0 - NLL) / nu``, about chi-square distributed with
-   the depth's one degree of freedom (plus the search over depths) where there is no DH signal.
+4. *Null test*: the same window explained without the DOE -- the same texture family seen through an
+   in-focus lens (``lambda_0 = exp(B c_0) G_focus + sigma2 G_n``; its Gaussian term absorbs a smooth
+   blur) -- and ``llr = (NLL_0 - NLL) / nu``, about chi-square distributed with the depth's one degree
+   of freedom (plus the search over depths) where there is no DH signal.
 """
 from __future__ import annotations
 
@@ -48,9 +48,6 @@ from em3d_core.dh_spectra import WindowSpectra, texture_basis
 
 __all__ = ["LikelihoodSettings", "WindowFits", "fit_windows", "periodograms"]
 
-_EULER = 0.5772156649015329
-#: stack depths between the chosen depth and a rival basin (:attr:`WindowFits.rival`)
-RIVAL_STEPS = 3     # E[log P / lambda] = -gamma for an exponential periodogram bin
 
 
 @dataclass(frozen=True)
@@ -84,11 +81,6 @@ class WindowFits:
     llr : log-likelihood ratio of "DH signal" against "no DH signal" (per effective bin: /nu).
     nll : the Whittle negative log-likelihood at the maximum (per effective bin).
     coarse_position : the coarse search's stack position.
-    rival : how much worse (NLL per effective bin, low frequencies) the best candidate depth more than
-        :data:`RIVAL_STEPS` stack depths away fits; small: another depth explains the window about as
-        well (inf: no such candidate).
-    fit_z : goodness of fit of the chosen model, a z-score of the deviance on the single bins (about
-        N(0, 1) where the image model holds; large where the texture is not a smooth-spectrum field).
     """
 
     position: np.ndarray
@@ -97,15 +89,11 @@ class WindowFits:
     llr: np.ndarray
     nll: np.ndarray
     coarse_position: np.ndarray
-    rival: np.ndarray
-    fit_z: np.ndarray
 
 
 def periodograms(patches: np.ndarray, spectra: WindowSpectra, *, workers: int = 1) -> np.ndarray:
     """(N, M) float32 ``|FFT(w D x)|^2`` of each patch (N, n, n) at the model's bins (``D`` the
     prewhitening Laplacian; grouped bins: their mean)."""
-    from scipy.ndimage import convolve
-
     x = np.asarray(patches, dtype=np.float32)
     # prewhitened: the Laplacian's valid part (n - 2 samples; the model's lags see the same kernel)
     x = (x[:, :-2, 1:-1] + x[:, 2:, 1:-1] + x[:, 1:-1, :-2] + x[:, 1:-1, 2:] - 4 * x[:, 1:-1, 1:-1])
@@ -129,14 +117,17 @@ def _falling(settings: LikelihoodSettings) -> np.ndarray:
     return top
 
 
-def _smooth_fit(logp: np.ndarray, base: np.ndarray, b: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
-    """Weighted least squares ``logp - base ~ b c`` per window: c (N, p)."""
-    r = logp - base
-    if w is None:
-        c, *_ = np.linalg.lstsq(b.astype(np.float64), r.T.astype(np.float64), rcond=None)
-        return c.T
+def _gram(w: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, p, p) float64 ``B' W B`` of every window (weights ``w`` (N, M), basis ``b`` (M, p)): one matrix
+    product with the basis's column products."""
     p = b.shape[1]
-    a = (w @ (b[:, :, None] * b[:, None, :]).reshape(-1, p * p)).reshape(-1, p, p).astype(np.float64)
+    return (w @ (b[:, :, None] * b[:, None, :]).reshape(-1, p * p)).reshape(-1, p, p).astype(np.float64)
+
+
+def _smooth_fit(logp: np.ndarray, base: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weighted least squares ``logp - base ~ b c`` per window (weights ``w`` (N, M)): c (N, p)."""
+    r = logp - base
+    a = _gram(w, b)
     rhs = (w * r) @ b
     return np.linalg.solve(a + 1e-9 * np.eye(b.shape[1]), rhs.astype(np.float64)[..., None])[..., 0]
 
@@ -153,7 +144,7 @@ def _coarse_rss(logs: np.ndarray, w: np.ndarray, logg: np.ndarray, b: np.ndarray
     s_lg = wl @ logg.T                                            # (N, J)
     s_gg = w @ (logg * logg).T                                     # (N, J)
     p = b.shape[1]
-    a = (w @ (b[:, :, None] * b[:, None, :]).reshape(-1, p * p)).reshape(-1, p, p).astype(np.float64)
+    a = _gram(w, b)
     a += 1e-6 * np.eye(p) * (np.trace(a, axis1=1, axis2=2)[:, None, None] / p + 1e-30)
     r = (wl @ b)[:, :, None] - np.stack([(w * b[:, i]) @ logg.T for i in range(p)], axis=1)   # (N, p, J)
     r = r.astype(np.float64)
@@ -248,7 +239,7 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     n_win = patches.shape[0]
     if n_win == 0:
         e = np.zeros(0)
-        return WindowFits(e, e, e, e, e, e, e, e)
+        return WindowFits(e, e, e, e, e, e)
     p = periodograms(patches, spectra, workers=workers)
     noise = (np.asarray(noise_var, dtype=np.float32)[:, None] * spectra.g_noise[None, :])
     # starts from the log of the noise-subtracted periodogram (a textureless window starts textureless)
@@ -276,12 +267,6 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     best_c = np.argmin(nll_c, axis=1)
     j = top[np.arange(n_win), best_c]
     s0 = j.astype(np.float64)
-    # the nearest rival: the best candidate more than RIVAL_STEPS stack depths from the chosen one (a
-    # second basin: the DH's rotation nearly repeats beyond the stack's ends, a coarse texture fits
-    # several depths); its NLL above the chosen one's, per effective bin
-    far = np.abs(top - j[:, None]) > RIVAL_STEPS
-    rival = np.where(far.any(axis=1), np.min(np.where(far, nll_c, np.inf), axis=1) - nll_c[np.arange(n_win), best_c],
-                     np.inf) / spectra.dof_factor
     # the texture at the chosen depth over all bins (the low bins' fit does not extrapolate), then both
     g_0 = spectra.g_self[j]
     c_start = np.minimum(_smooth_fit(logs, np.log(np.maximum(g_0, 1e-30)), b, w), c_max)
@@ -298,20 +283,10 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     sigma_s = np.sqrt(np.maximum(nu * cov[:, 0, 0], 0.0))
     z = spectra.depth_of(s)
     sigma_z = z * z * spectra.inv_step * sigma_s
-    # goodness of fit on the single (ungrouped) bins: sum (x - 1 - log x), x = P / lambda, is ~ M gamma
-    # with variance ~ nu M (pi^2 / 6 - 1) where the model holds; a texture the model cannot describe
-    # (line spectra, edges) fits far worse, however well it picks a depth
-    single = nb == 1
-    g_fin, _ = spectra.transfer(s)
-    lam = np.exp(np.clip(c.astype(np.float32) @ b.T, -60, 60)) * g_fin + noise
-    x = (p / lam)[:, single]
-    m_single = int(single.sum())
-    dev = np.sum(x - 1.0 - np.log(np.maximum(x, 1e-30)), axis=1, dtype=np.float64)
-    fit_z = (dev - m_single * _EULER) / np.sqrt(nu * m_single * (np.pi ** 2 / 6 - 1))
     # 4. null test: no DOE, a smooth texture through an in-focus lens
     g_focus = np.broadcast_to(spectra.g_focus[None, :], p.shape)
     c0 = np.minimum(_smooth_fit(logs, np.log(spectra.g_focus)[None, :], b, w), c_max)
     _, _, nll0, _ = _scoring(p, noise, b, c0, lambda _s: (g_focus, None), None, settings.iterations, 0.0, 0.0, c_max,
                              nb)
     return WindowFits(position=s, depth_m=z, sigma_m=sigma_z, llr=(nll0 - nll) / nu, nll=nll / nu,
-                      coarse_position=s0, rival=rival, fit_z=fit_z)
+                      coarse_position=s0)

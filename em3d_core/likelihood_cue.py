@@ -70,7 +70,7 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
     spectra = window_spectra(stack, win, taper_alpha=cfg.likelihood_taper, max_freq=MAX_FREQ, group_above=GROUP_ABOVE)
     gain = sensor.gain_e_per_count * (sensor.max_count / 255.0 if counts_8bit else 1.0)
     n = gv * gu
-    fields = ("position", "depth_m", "sigma_m", "llr", "rival", "fit_z")
+    fields = ("position", "depth_m", "sigma_m", "llr")
     out = {f: np.full(n, np.nan) for f in fields}
     if n:
         view = np.lib.stride_tricks.sliding_window_view(img, (win, win))
