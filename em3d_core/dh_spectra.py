@@ -26,7 +26,7 @@ stack depths (weight t of the farther one) the PSF is ``(1 - t) h_0 + t h_1``, s
 
 with ``G_01`` the (symmetrized) cross term; it is exact for the stack's own interpolation.
 
-Without a taper (``taper="none"``) the same code gives the field's spectrum itself sampled on the
+Without a taper (a negative ``taper_alpha``) the same code gives the field's spectrum itself sampled on the
 window's frequency grid (``a_w = 1``): ``S |H_z B|^2 + sigma2 |B|^2``, the model of the bounds.
 
 Frequencies are cycles per pixel on the ``(n, n // 2 + 1)`` grid of ``scipy.fft.rfft2``; only one
@@ -35,8 +35,8 @@ bin of each conjugate pair is kept (:func:`half_plane_bins`), without the DC and
 """
 from __future__ import annotations
 
-import functools
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,8 +71,8 @@ def texture_basis(kv: np.ndarray, ku: np.ndarray, *, radial: int, angular: int) 
     """(M, p) basis of a texture's log power spectrum at frequencies (kv, ku) (cycles/pixel).
 
     Columns: ``rho**j`` for j = 0..radial with ``rho = log(|k| / 0.1)`` (a smooth radial profile: a
-    power law for radial = 1), ``(|k| / 0.1)**2`` (the Gaussian fall of a blurred, coarse texture), then ``cos(2 m phi)``, ``sin(2 m phi)`` for m = 1..angular (directional
-    texture, e.g. a grain). Smooth in k on purpose: the DH code is the fine fringe pattern
+    power law for radial = 1), ``(|k| / 0.1)**2`` (the Gaussian fall of a blurred, coarse texture),
+    then ``cos(2 m phi)``, ``sin(2 m phi)`` for m = 1..angular (directional texture, e.g. a grain). Smooth in k on purpose: the DH code is the fine fringe pattern
     ``cos^2(pi k . d)``, which such a basis cannot mimic (a free radial profile can: see
     :mod:`em3d_core.dh_likelihood`).
     """
@@ -98,8 +98,8 @@ class WindowSpectra:
     inv_depths : (K,) 1/z of the stack's depths (1/m), decreasing.
     g_self : (K, M) ``G_kk``: the signal transfer at each stack depth (per unit texture spectrum).
     g_cross : (K - 1, M) ``G_k,k+1``: the symmetrized cross term of neighbouring depths.
-    g_noise : (M,) ``G_n``: the noise transfer per unit raw-pixel noise variance.
-    g_focus : (M,) the transfer of an in-focus lens without the DOE (the box ``b`` alone): the null model.
+    g_noise : (M,) ``G_n``: the noise transfer per unit raw-pixel noise variance; also the transfer of
+        an in-focus lens without the DOE (the box ``b`` alone), :attr:`g_focus`.
     taper_alpha : the Tukey fraction of the taper (-1: none, the field spectrum).
     dof_factor : ``nu = n^2 sum w^4 / (sum w^2)^2``: a tapered periodogram's bins are correlated, and a
         sum over them carries the information of ``1 / nu`` as many independent bins (1 without a taper).
@@ -121,12 +121,17 @@ class WindowSpectra:
     g_self: np.ndarray
     g_cross: np.ndarray
     g_noise: np.ndarray
-    g_focus: np.ndarray
     taper_alpha: float
     dof_factor: float
     taper: np.ndarray
     group_starts: np.ndarray | None = None
     counts: np.ndarray | None = None
+
+    @property
+    def g_focus(self) -> np.ndarray:
+        """(M,) the transfer of an in-focus lens without the DOE, the null model's: the box's alone, which
+        is the noise's transfer (:attr:`g_noise`)."""
+        return self.g_noise
 
     @property
     def n_bins(self) -> np.ndarray:
@@ -221,14 +226,13 @@ def _grouped(sp: WindowSpectra, group_above: float) -> WindowSpectra:
     block = (iv // GROUP_PX) * (n // 2 + 1) + iu // GROUP_PX
     key = np.where(single, sp.bins, n * (n // 2 + 1) + block)   # singles keep their own bin's key
     order = np.argsort(key, kind="stable")
-    uniq, starts, counts = np.unique(key[order], return_index=True, return_counts=True)
+    _, starts, counts = np.unique(key[order], return_index=True, return_counts=True)
 
     def mean(a: np.ndarray) -> np.ndarray:
         return (np.add.reduceat(np.asarray(a, dtype=np.float64)[..., order], starts, axis=-1) / counts).astype(a.dtype)
 
     return dataclasses.replace(sp, bins=sp.bins[order], kv=mean(sp.kv), ku=mean(sp.ku), g_self=mean(sp.g_self),
-                               g_cross=mean(sp.g_cross), g_noise=mean(sp.g_noise), g_focus=mean(sp.g_focus),
-                               group_starts=starts, counts=counts.astype(np.float32))
+                               g_cross=mean(sp.g_cross), g_noise=mean(sp.g_noise), group_starts=starts, counts=counts.astype(np.float32))
 
 
 _STACKS: dict[int, PSFStack] = {}
@@ -258,40 +262,32 @@ def _build(stack: PSFStack, n: int, taper_alpha: float, min_radius_bins: float, 
     psf = np.asarray(stack.psf, dtype=np.float64)
     k_depths, kh, kw = psf.shape
     box = convolve2d(np.ones((2, 2)), PREWHITEN)
-    big = int(sfft.next_fast_len(max(2 * n, kh + box.shape[0] - 1 + n), real=True))
-    big = max(big, 2 * n)
-    # the PSFs through the sliding sum's box, transformed once on the lag grid
-    hb = sfft.rfft2(psf, s=(big, big)) * sfft.rfft2(box, s=(big, big))[None]
-    if taper_alpha < 0:
-        w = np.ones((n, n))
-        aw = 1.0
-        nu = 1.0
-    else:
-        w = taper_2d(n, taper_alpha)
-        aw = _autocorr_taper(w, big)
-        nu = float(n * n * np.sum(w ** 4) / np.sum(w ** 2) ** 2)
-    ab = sfft.irfft2(np.abs(sfft.rfft2(box, s=(big, big))) ** 2, s=(big, big))
     bins = half_plane_bins(n, min_radius_bins=min_radius_bins, max_freq=max_freq)
-
     if taper_alpha < 0:
         # the field's own spectrum sampled on the window's frequencies (every lag, no window)
-        hk = _sampled_transfer(psf, box, n)                                    # (K, n, n // 2 + 1)
-        flat = hk.reshape(k_depths, -1)[:, bins]
+        w, nu = np.ones((n, n)), 1.0
+        flat = _sampled_transfer(psf, box, n).reshape(k_depths, -1)[:, bins]      # (K, M)
         bk = _sampled_transfer(np.ones((1, 1, 1)), box, n).ravel()[bins]
         g_self = np.abs(flat) ** 2
         g_cross = (flat[:-1] * np.conj(flat[1:])).real
         g_noise = np.abs(bk) ** 2
     else:
+        w = taper_2d(n, taper_alpha)
+        nu = float(n * n * np.sum(w ** 4) / np.sum(w ** 2) ** 2)
+        big = int(sfft.next_fast_len(max(2 * n, kh + box.shape[0] - 1 + n), real=True))
+        aw = _autocorr_taper(w, big)
+        # the PSFs through the sliding sum's box, transformed once on the lag grid
+        hb = sfft.rfft2(psf, s=(big, big)) * sfft.rfft2(box, s=(big, big))[None]
+
         def spectrum(lag: np.ndarray) -> np.ndarray:
             return _fold_dft(aw * lag, n).ravel()[bins]
 
         g_self = np.stack([spectrum(sfft.irfft2(np.abs(hb[k]) ** 2, s=(big, big))) for k in range(k_depths)])
         g_cross = np.stack([spectrum(sfft.irfft2((hb[k] * np.conj(hb[k + 1])).real, s=(big, big)))
                             for k in range(k_depths - 1)])
-        g_noise = spectrum(ab)
+        g_noise = spectrum(sfft.irfft2(np.abs(sfft.rfft2(box, s=(big, big))) ** 2, s=(big, big)))
     kv = np.broadcast_to(sfft.fftfreq(n)[:, None], (n, n // 2 + 1)).ravel()[bins]
     ku = np.broadcast_to(sfft.rfftfreq(n)[None, :], (n, n // 2 + 1)).ravel()[bins]
     return WindowSpectra(window_px=window_px, grid_px=n, bins=bins, kv=kv, ku=ku, inv_depths=1.0 / np.asarray(stack.depths_m, float),
                          g_self=g_self.astype(np.float32), g_cross=g_cross.astype(np.float32),
-                         g_noise=g_noise.astype(np.float32), g_focus=g_noise.astype(np.float32),
-                         taper_alpha=float(taper_alpha), dof_factor=nu, taper=w)
+                         g_noise=g_noise.astype(np.float32), taper_alpha=float(taper_alpha), dof_factor=nu, taper=w)
