@@ -18,7 +18,7 @@ from em3d_core.depth_cue import DepthCue, texture_snr_grid, window_starts
 from em3d_core.dh_likelihood import LikelihoodSettings, fit_windows
 from em3d_core.dh_spectra import window_spectra
 from em3d_core.errors import InputError
-from em3d_core.psf_stack import PSFStack
+from em3d_core.psf_stack import PSFStack, check_stack
 from em3d_core.runtime import map_parallel
 
 __all__ = ["likelihood_depth", "require_dh_signal", "NO_DH_SIGNAL", "OUT_OF_RANGE"]
@@ -49,7 +49,8 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
     intensity : (h, w) polarization-free intensity at sensor resolution (counts above dark), e.g.
         :func:`em3d_core.depth_cue.s0_sliding_sum`.
     camera : the sensor's noise model and ``reconstruction.cue`` (window, stride, threshold, taper).
-    stack : the PSF stack the camera file names (its pixel pitch must be the sensor's).
+    stack : the PSF stack the camera file names (:func:`em3d_core.psf_stack.check_stack`: the sensor's
+        pixel pitch, the calibration's depths).
     offset_px : position of ``intensity[0, 0]`` in frame pixels (0.5 for the sliding 2 x 2 sum).
     counts_8bit : the frame is an 8-bit frame of a deeper sensor (noise model in 8-bit counts).
 
@@ -60,9 +61,7 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
     """
     cfg = settings or camera.reconstruction.cue
     sensor = camera.sensor
-    if abs(stack.pixel_pitch_m - sensor.pixel_pitch_m) > 1e-3 * sensor.pixel_pitch_m:
-        raise InputError(f"the PSF stack is sampled at {stack.pixel_pitch_m} m pixels, the sensor has "
-                         f"{sensor.pixel_pitch_m} m", field="calibration.psf_stack")
+    check_stack(stack, camera)
     img = np.asarray(intensity, dtype=np.float32)
     win, stride = int(cfg.window_px), int(cfg.stride_px)
     sv, su = window_starts(img.shape[0], win, stride), window_starts(img.shape[1], win, stride)

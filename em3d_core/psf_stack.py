@@ -82,36 +82,58 @@ class PSFStack:
                        wavelengths_m=z["wavelengths_m"], key=str(z["key"]) if "key" in z.files else "")
 
 
+def read_psf_stack(path: str | Path, *, field: str | None = None) -> PSFStack:
+    """A ``psf_stack.npz`` (:meth:`PSFStack.save`: ``em3d psf``'s, ``em3d psf import``'s), read once per
+    file version; a missing, unreadable or malformed file is an :class:`~em3d_core.errors.InputError`
+    naming it (and ``field``)."""
+    from em3d_core.errors import InputError
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("no such PSF stack file", path=path, field=field)
+    try:
+        stack = _load_cached(str(path.resolve()), path.stat().st_mtime_ns)
+    except (OSError, KeyError, ValueError, EOFError) as exc:
+        raise InputError(f"not a PSF stack file (psf_stack.npz with depths_m, psf, pixel_pitch_m): {exc}",
+                         path=path, field=field) from None
+    z, psf = np.asarray(stack.depths_m, float), np.asarray(stack.psf)
+    if psf.ndim != 3 or z.ndim != 1 or z.size < 2 or psf.shape[0] != z.size:
+        raise InputError(f"needs (K,) depths and (K, H, W) kernels, K >= 2; got {z.shape} and {psf.shape}",
+                         path=path, field=field)
+    if not (np.all(np.isfinite(z)) and np.all(z > 0) and np.all(np.diff(z) > 0) and np.all(np.isfinite(psf))):
+        raise InputError("depths must be positive and increasing, the kernels finite", path=path, field=field)
+    return stack
+
+
+def check_stack(stack: PSFStack, camera: "Camera", *, path: str | Path | None = None,
+                field: str = "calibration.psf_stack") -> None:
+    """Raise :class:`~em3d_core.errors.InputError` where ``stack`` does not fit ``camera``: sampled at
+    another pixel pitch than the sensor's, or its depths not spanning the calibration's range."""
+    from em3d_core.errors import InputError
+
+    pitch = camera.sensor.pixel_pitch_m
+    if abs(stack.pixel_pitch_m - pitch) > 1e-3 * pitch:
+        raise InputError(f"sampled at {stack.pixel_pitch_m} m pixels, the sensor's are {pitch} m", path=path,
+                         field=field)
+    cal = camera.calibration
+    z = np.asarray(stack.depths_m)
+    if cal is not None and (z[0] > cal.z_min_m * (1 + 1e-6) or z[-1] < cal.z_max_m * (1 - 1e-6)):
+        raise InputError(f"spans {z[0]:.3f}-{z[-1]:.3f} m, the calibration {cal.z_min_m:.3f}-{cal.z_max_m:.3f} m",
+                         path=path, field=field)
+
+
 def camera_psf_stack(camera: "Camera") -> PSFStack | None:
     """The PSF stack that ``camera``'s ``[calibration].psf_stack`` names (None when it names none).
 
     Raises :class:`~em3d_core.errors.InputError` (field ``calibration.psf_stack``) for a missing or
-    unreadable file, a stack sampled at another pixel pitch than the sensor's, or one whose depths
-    do not span the calibration's range.
+    unreadable file (:func:`read_psf_stack`), or a stack that does not fit the camera
+    (:func:`check_stack`).
     """
-    from em3d_core.errors import InputError
-
     cal = camera.calibration
     if cal is None or not cal.psf_stack:
         return None
-    path = Path(cal.psf_stack)
-    if not path.is_file():
-        raise InputError("the PSF stack file does not exist", path=path, field="calibration.psf_stack")
-    try:
-        stack = _load_cached(str(path.resolve()), path.stat().st_mtime_ns)
-    except (OSError, ValueError, KeyError) as exc:
-        raise InputError(f"not a PSF stack (psf_stack.npz with depths_m, psf, pixel_pitch_m): {exc}",
-                         path=path, field="calibration.psf_stack") from None
-    pitch = camera.sensor.pixel_pitch_m
-    if abs(stack.pixel_pitch_m - pitch) > 1e-3 * pitch:
-        raise InputError(f"sampled at {stack.pixel_pitch_m} m pixels, the sensor's are {pitch} m", path=path,
-                         field="calibration.psf_stack")
-    z = np.asarray(stack.depths_m)
-    if z.ndim != 1 or z.size < 2 or np.any(np.diff(z) <= 0) or stack.psf.shape[0] != z.size:
-        raise InputError("depths_m must increase, one kernel per depth", path=path, field="calibration.psf_stack")
-    if z[0] > cal.z_min_m * (1 + 1e-6) or z[-1] < cal.z_max_m * (1 - 1e-6):
-        raise InputError(f"spans {z[0]:.3f}-{z[-1]:.3f} m, the calibration {cal.z_min_m:.3f}-{cal.z_max_m:.3f} m",
-                         path=path, field="calibration.psf_stack")
+    stack = read_psf_stack(cal.psf_stack, field="calibration.psf_stack")
+    check_stack(stack, camera, path=cal.psf_stack)
     return stack
 
 

@@ -45,7 +45,7 @@ from em3d_core.errors import InputError
 from em3d_core.psf_stack import PSFStack
 
 __all__ = ["BoundsSettings", "BoundGrid", "QUICK", "depth_grid", "bound_grid", "contrast_curves",
-           "format_tables", "study_figure", "read_stack", "load_inputs", "run_study", "main"]
+           "format_tables", "study_figure", "load_inputs", "run_study", "main"]
 
 #: what the study writes into --out
 OUTPUTS = ("cue_bounds.json", "cue_bounds.png")
@@ -250,24 +250,6 @@ def study_figure(path: Path, grid: BoundGrid, curves: BoundGrid, settings: Bound
     save_figure(fig, path)
 
 
-def read_stack(path: Path) -> PSFStack:
-    """A ``psf_stack.npz`` (:meth:`PSFStack.save`: ``em3d psf``'s, or a measured one); a missing or
-    malformed file is an :class:`InputError` naming it."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("no such PSF stack file", path=path)
-    try:
-        stack = PSFStack.load(path)
-    except (OSError, KeyError, ValueError, EOFError) as exc:
-        raise InputError(f"not a PSF stack file ({exc})", path=path) from None
-    z, psf = np.asarray(stack.depths_m, float), np.asarray(stack.psf)
-    if psf.ndim != 3 or z.ndim != 1 or z.size < 2 or psf.shape[0] != z.size:
-        raise InputError(f"needs (K,) depths and (K, H, W) kernels, K >= 2; got {z.shape} and {psf.shape}", path=path)
-    if not (np.all(np.isfinite(z)) and np.all(z > 0) and np.all(np.diff(z) > 0) and np.all(np.isfinite(psf))):
-        raise InputError("depths must be positive and increasing, the kernels finite", path=path)
-    return stack
-
-
 def load_inputs(settings: BoundsSettings, stack_path: Path | None = None):
     """The camera (:data:`CAMERA`) and its PSF stack (built or read from the cache; or read from
     ``stack_path``), with ``settings`` validated against them (:class:`InputError` naming the option)."""
@@ -280,7 +262,9 @@ def load_inputs(settings: BoundsSettings, stack_path: Path | None = None):
 
         stack = build_psf_stack(camera)
     else:
-        stack = read_stack(stack_path)
+        from em3d_core.psf_stack import read_psf_stack
+
+        stack = read_psf_stack(stack_path, field="--stack")
     settings.validate(stack, camera.sensor.max_count)
     return camera, stack
 
