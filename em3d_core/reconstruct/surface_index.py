@@ -122,7 +122,9 @@ def relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray, 
     rv = (cue.centres_v[gi] - off) / (b * d)
     ru = (cue.centres_u[gj] - off) / (b * d)
     target = np.log(cue.depth_m[gi, gj])
-    wts = np.ones(target.size)
+    # a likelihood cue's windows weigh by their own log-depth variance (sigma / z)^-2; the cepstrum's alike
+    wts = (np.ones(target.size) if cue.sigma_m is None
+           else 1.0 / np.square(np.maximum(cue.sigma_m[gi, gj], 1e-4 * cue.depth_m[gi, gj]) / cue.depth_m[gi, gj]))
     energy = None
     if s0 is not None:          # the texture's spectral energy scales with the squared shading
         energy = np.square(np.nan_to_num(block_mean(np.asarray(s0, np.float32), d), nan=0.0))
