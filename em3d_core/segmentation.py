@@ -20,8 +20,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["segment", "segments_from_mask", "upsample_nearest", "continuous_depths", "depth_clusters",
-           "watershed_segments"]
+__all__ = ["segment", "segments_from_mask", "upsample_nearest", "depth_clusters", "watershed_segments"]
 
 
 def upsample_nearest(small: np.ndarray, factor: int, shape: tuple[int, int]) -> np.ndarray:
@@ -82,33 +81,11 @@ def segment(signal: np.ndarray, barrier: np.ndarray, *, min_px: int = 400, regro
     return np.where(back, grown, lab).astype(np.int32)
 
 
-def continuous_depths(za: np.ndarray, zb: np.ndarray, *, rel: float, sigma_a: np.ndarray | None = None,
-                      sigma_b: np.ndarray | None = None, k_sigma: float = 5.0, slope_rel: float = 0.0) -> np.ndarray:
-    """Whether two depths (m) may lie on one continuous surface: they differ by less than ``rel`` of
-    their mean, and, with their 1-sigma uncertainties (m), also by less than the larger of ``k_sigma``
-    combined sigmas (the noise) and ``slope_rel`` of their mean (what a steep surface between them
-    allows; e.g. ``tan(80 deg)`` times the lateral distance over the depth).
-
-    Without sigmas the relative test alone decides (a cue that reports none: its wrong peaks must not
-    cut a surface); with them a step far above the noise is a discontinuity even where ``rel`` would
-    bridge it."""
-    za, zb = np.asarray(za, float), np.asarray(zb, float)
-    mean = 0.5 * (za + zb)
-    diff = np.abs(za - zb)
-    ok = diff < rel * mean
-    if sigma_a is not None and sigma_b is not None:
-        ok &= diff < np.maximum(k_sigma * np.hypot(sigma_a, sigma_b), slope_rel * mean)
-    return ok
-
-
-def depth_clusters(depth: np.ndarray, *, rel: float = 0.06, sigma: np.ndarray | None = None,
-                   k_sigma: float = 5.0, slope_rel: float = 0.0) -> np.ndarray:
+def depth_clusters(depth: np.ndarray, *, rel: float = 0.06) -> np.ndarray:
     """Group the valid cells of a coarse depth map into clusters of continuous depth.
 
-    Two 4-neighbouring valid cells are linked when :func:`continuous_depths` says they may lie on one
-    surface (their depths differ by less than ``rel`` of their mean; with per-cell ``sigma`` (m), also
-    by less than ``k_sigma`` combined sigmas or ``slope_rel`` of their mean); clusters are the connected
-    components of that graph.
+    Two 4-neighbouring valid cells are linked when their depths differ by less than ``rel`` of their
+    mean; clusters are the connected components of that graph.
 
     Returns
     -------
@@ -119,15 +96,13 @@ def depth_clusters(depth: np.ndarray, *, rel: float = 0.06, sigma: np.ndarray | 
 
     z = np.asarray(depth, dtype=np.float64)
     ok = np.isfinite(z)
-    sg = None if sigma is None else np.asarray(sigma, dtype=np.float64)
     gv, gu = z.shape
     idx = np.arange(gv * gu).reshape(gv, gu)
     rows, cols = [], []
     for a, b in (((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
                  ((slice(1, None), slice(None)), (slice(None, -1), slice(None)))):
-        link = ok[a] & ok[b] & continuous_depths(z[a], z[b], rel=rel, sigma_a=None if sg is None else sg[a],
-                                                 sigma_b=None if sg is None else sg[b], k_sigma=k_sigma,
-                                                 slope_rel=slope_rel)
+        za, zb = z[a], z[b]
+        link = ok[a] & ok[b] & (np.abs(za - zb) < rel * 0.5 * (za + zb))
         rows.append(idx[a][link])
         cols.append(idx[b][link])
     r = np.concatenate(rows) if rows else np.zeros(0, int)

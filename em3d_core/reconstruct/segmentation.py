@@ -20,10 +20,10 @@ from em3d_core.depth_cue import DepthCue
 from em3d_core.reconstruct.grid import cell_fractions
 from em3d_core.reconstruct.inputs import resize_mask
 from em3d_core.runtime import map_parallel
-from em3d_core.segmentation import (continuous_depths, depth_clusters, relabel_by_size, segment, segments_from_mask, upsample_nearest,
+from em3d_core.segmentation import (depth_clusters, relabel_by_size, segment, segments_from_mask, upsample_nearest,
                                     watershed_segments)
 
-__all__ = ["JUMP_SIGMAS", "MAX_SLOPE_DEG", "WATERSHED_BLOCK_PX", "Segmentation", "depth_markers", "slope_allowance", "edge_strength", "merge_segments_without_cue",
+__all__ = ["WATERSHED_BLOCK_PX", "Segmentation", "depth_markers", "edge_strength", "merge_segments_without_cue",
            "segment_frame", "watershed_edges"]
 
 
@@ -32,54 +32,21 @@ __all__ = ["JUMP_SIGMAS", "MAX_SLOPE_DEG", "WATERSHED_BLOCK_PX", "Segmentation",
 WATERSHED_BLOCK_PX = 300_000
 
 
-#: a depth step between neighbouring windows of a cue with sigmas is a discontinuity beyond this many
-#: combined sigmas (and beyond what :data:`MAX_SLOPE_DEG` allows)
-JUMP_SIGMAS = 5.0
-#: the steepest continuous surface a step between neighbouring windows is taken for (deg of zenith)
-MAX_SLOPE_DEG = 80.0
-
-
-def slope_allowance(cue: DepthCue, focal_px: float) -> float:
-    """Relative depth change between neighbouring cue windows (one stride apart) that a continuous
-    surface at :data:`MAX_SLOPE_DEG` makes: ``tan(MAX_SLOPE_DEG) * stride / focal`` (independent of the
-    depth; 1.6 % with the prototype's 48 px stride and 17 151 px focal length)."""
-    return float(np.tan(np.radians(MAX_SLOPE_DEG)) * cue.stride_px / focal_px)
-
-
-def depth_markers(cue: DepthCue, shape: tuple[int, int], b: int, jump_rel: float, *, slope_rel: float = 0.0
-                  ) -> np.ndarray:
+def depth_markers(cue: DepthCue, shape: tuple[int, int], b: int, jump_rel: float) -> np.ndarray:
     """Watershed seeds on the working grid from the depth clusters of the raw depth cue.
 
     Cells whose valid 4-neighbours all belong to their own cluster (interior cells) of clusters with
     at least 2 cells, at a depth level (clusters within ``depth_jump_rel`` of each other) holding at
     least 4 cells and 10 % of the valid cells, each mark a square of half a stride around their centre.
-    A cue with per-window sigmas (the likelihood cue) also separates depths that differ by more than
-    :data:`JUMP_SIGMAS` combined sigmas and ``slope_rel`` (:func:`slope_allowance`), between
-    neighbouring windows and between levels (:func:`em3d_core.segmentation.continuous_depths`): a
-    step of 10 cm at 0.6 m (16 %) is ~16 sigma of its windows, and a relative threshold (18 % where
-    the DoLP says continuous) would bridge it.
     """
-    sigma = cue.sigma_m
-    clusters = depth_clusters(cue.depth_m, rel=jump_rel, sigma=sigma, k_sigma=JUMP_SIGMAS, slope_rel=slope_rel)
+    clusters = depth_clusters(cue.depth_m, rel=jump_rel)
     counts = np.bincount(clusters.ravel())
     # a cluster seeds a segment only if it is more than a few stray windows (wrong cepstrum peaks
     # next to each other would otherwise cut a continuous surface)
     # (clusters at one depth level -- a wall seen around an object in several pieces -- count together)
     n_cl = counts.size
     med = np.array([np.median(cue.depth_m[clusters == i]) if i and counts[i] else np.nan for i in range(n_cl)])
-    # a level's noise: the median sigma of its windows (not over sqrt(n): pieces of a slanted wall differ)
-    sig = (None if sigma is None else
-           np.array([np.median(sigma[clusters == i]) if i and counts[i] else np.nan for i in range(n_cl)]))
-
-    def sigma_close(a, i: int):
-        """Levels ``a`` within the noise of level ``i`` (always, for a cue without sigmas)."""
-        if sig is None:
-            return True
-        idx = slice(1, None) if a is None else a
-        return continuous_depths(med[idx], med[i], rel=np.inf, sigma_a=sig[idx], sigma_b=sig[i],
-                                 k_sigma=JUMP_SIGMAS, slope_rel=slope_rel)
-
-    level_size = np.array([counts[1:][(np.abs(med[1:] - med[i]) < jump_rel * med[i]) & sigma_close(None, i)].sum()
+    level_size = np.array([counts[1:][np.abs(med[1:] - med[i]) < jump_rel * med[i]].sum()
                            if i and counts[i] else 0 for i in range(n_cl)])
     big = (counts >= 2) & (level_size >= max(4, int(np.ceil(0.1 * cue.valid.sum()))))
     big[0] = False
@@ -102,9 +69,9 @@ def depth_markers(cue: DepthCue, shape: tuple[int, int], b: int, jump_rel: float
     order = [i for i in np.argsort(np.nan_to_num(med, nan=np.inf)) if i and big[i]]
     current, ref = 0, None
     for i in order:
-        if ref is None or med[i] > med[ref] * (1 + jump_rel) or not sigma_close(i, ref):
+        if ref is None or med[i] > ref * (1 + jump_rel):
             current += 1
-            ref = i
+            ref = med[i]
         level[i] = current
     return level[markers]
 
@@ -200,8 +167,7 @@ def segment_frame(signal: np.ndarray, dolp: np.ndarray, s0: np.ndarray, continui
     """
     shape = signal.shape
     jump = cfg.segmentation.depth_jump_rel * (3.0 if continuity.continuous else 1.0)
-    markers = (depth_markers(cue, shape, b, jump, slope_rel=slope_allowance(cue, camera.focal_px))
-               if (improved and mask is None) else None)
+    markers = depth_markers(cue, shape, b, jump) if (improved and mask is None) else None
     if mask is not None:
         labels = segments_from_mask(resize_mask(mask, shape, camera.frame_shape, b), min_px=1)
         labels = np.where(signal, labels, 0).astype(np.int32)

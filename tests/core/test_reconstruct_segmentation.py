@@ -130,31 +130,6 @@ def test_improved_segmentation_follows_the_image_edge_between_two_depths(cam):
     assert segment_frame(signal, dolp, s0, cont, factor, cue, cam, B, cfg, improved=False).count == 1
 
 
-def test_a_cue_with_sigmas_cuts_a_step_the_relative_test_bridges_where_the_dolp_says_continuous(cam):
-    """A 10 % step (0.7 to 0.77 m) on a frame whose DoLP is continuous: the relative test (3 x 6 % there)
-    bridges it, one segment; with the likelihood cue's sigmas (0.5 % per window: 14 combined sigmas) it
-    is a discontinuity, two segments split at the image edge."""
-    import dataclasses
-
-    signal, dolp, s0, cont, factor = _flat(cam)
-    assert cont.continuous
-    s0 = np.where(np.arange(W) < 100, 1.0, 0.4) * np.ones((H, 1))
-    cv, cu = cue_windows(cam)
-    depth = np.where(cu < 192, Z1, 1.1 * Z1) * np.ones((6, 1))
-    cue = synthetic_cue(cam, depth)
-    cfg = cam.reconstruction
-    edges = watershed_edges(dolp, s0, signal)
-    assert segment_frame(signal, dolp, s0, cont, factor, cue, cam, B, cfg, improved=True, edges=edges).count == 1
-    with_sigma = dataclasses.replace(cue, sigma_m=0.005 * depth, estimator="likelihood")
-    seg = segment_frame(signal, dolp, s0, cont, factor, with_sigma, cam, B, cfg, improved=True, edges=edges)
-    assert seg.count == 2
-    left, right = seg.labels[:, :100], seg.labels[:, 100:]
-    assert len(np.unique(left)) == 1 and len(np.unique(right)) == 1 and left[0, 0] != right[0, 0]
-    # the same step at 3 % sigma (2.4 combined sigmas) is within the noise: one segment
-    noisy = dataclasses.replace(cue, sigma_m=0.03 * depth, estimator="likelihood")
-    assert segment_frame(signal, dolp, s0, cont, factor, noisy, cam, B, cfg, improved=True, edges=edges).count == 1
-
-
 # ---------------------------------------------------------------------------------- without cue
 def _three_segments():
     """A (cols < 96), B (cols >= 96) and C, a box over both (rows 70-100, cols 66-112: 30 columns over A's

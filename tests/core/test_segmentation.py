@@ -131,25 +131,6 @@ def test_depth_clusters_chain_a_gradual_slope_but_cut_a_step_above_rel():
     assert (lab[:, :12] == 1).all() and (lab[:, 12:] == 2).all()
 
 
-def test_depth_clusters_with_sigmas_cut_a_step_far_above_the_noise_and_keep_a_steep_slope():
-    """With per-cell sigmas a 4 % step at 0.3 % sigma (9 combined sigmas) is cut although ``rel`` = 6 %
-    bridges it; the same step at 1 % sigma (2.8 combined sigmas) is not; a 1 % change per cell (a steep
-    surface) within ``slope_rel`` = 1.6 % stays one cluster even at tiny sigmas."""
-    from em3d_core.segmentation import continuous_depths
-
-    z = np.full((5, 10), 0.6)
-    z[:, 5:] *= 1.04
-    assert depth_clusters(z, rel=0.06).max() == 1
-    lab = depth_clusters(z, rel=0.06, sigma=0.003 * z, k_sigma=5.0, slope_rel=0.016)
-    assert lab.max() == 2 and (lab[:, :5] != lab[:, 5:6]).all()
-    assert depth_clusters(z, rel=0.06, sigma=0.01 * z, k_sigma=5.0, slope_rel=0.016).max() == 1
-    ramp = 0.6 * 1.01 ** np.arange(10) * np.ones((5, 1))
-    assert depth_clusters(ramp, rel=0.06, sigma=1e-5 * ramp, k_sigma=5.0, slope_rel=0.016).max() == 1
-    # the relative test still decides alone without sigmas, and caps the sigma test with them
-    assert continuous_depths(0.6, 0.62, rel=0.06) and not continuous_depths(0.6, 0.7, rel=0.06)
-    assert not continuous_depths(0.6, 0.7, rel=0.06, sigma_a=1.0, sigma_b=1.0)
-
-
 def test_depth_clusters_link_only_4_neighbours():
     z = np.full((4, 4), np.nan)
     z[0, 0] = z[1, 1] = 0.7                                     # diagonal: two clusters
