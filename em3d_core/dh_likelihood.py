@@ -278,8 +278,14 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
                             settings.iterations, settings.max_step, s_max, c_max, nb)
     # 3. sigma of the stack position, the texture profiled out, bins' correlation by the taper
     nu = spectra.dof_factor
+    # a window without any information (all zero: an unlit part of the frame) has a zero or undefined
+    # Fisher matrix; it gets no sigma instead of stopping the whole batch's inversion
+    tr = np.trace(f, axis1=1, axis2=2)
+    blank = ~(np.isfinite(tr) & (tr > 0))
+    eye = np.eye(f.shape[1])
     with np.errstate(invalid="ignore"):
-        cov = np.linalg.inv(f + 1e-12 * np.eye(f.shape[1]) * np.trace(f, axis1=1, axis2=2)[:, None, None])
+        cov = np.linalg.inv(np.where(blank[:, None, None], eye, f) + 1e-12 * eye * np.where(blank, 1.0, tr)[:, None, None])
+    cov[blank] = np.nan
     sigma_s = np.sqrt(np.maximum(nu * cov[:, 0, 0], 0.0))
     z = spectra.depth_of(s)
     sigma_z = z * z * spectra.inv_step * sigma_s
