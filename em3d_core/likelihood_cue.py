@@ -3,10 +3,14 @@ camera's PSF stack (:func:`em3d_core.dh_likelihood.fit_windows`), with its sigma
 the same window grid as the cepstrum cue (:mod:`em3d_core.depth_cue`).
 
 A window is valid (has a depth) when its null test passes (``llr > CueSettings.llr_threshold``: the
-DH pair is there) and its depth lies within 3 sigma of the calibrated range (``[calibration]``
+DH pair is there), its depth lies within 3 sigma of the calibrated range (``[calibration]``
 depths), away from the stack's margin depths beyond it (where the estimates of windows that hold
-little collect). A frame without any valid window has no DH signal:
-:func:`require_dh_signal` says so.
+little collect), and the window fits the model's premise, a texture over the whole window: at
+least :data:`MIN_LIT_SHARE` of it lit (above the polarimetry's ``dark_fraction`` of the frame's
+99.9th percentile). (The cepstrum's texture-SNR floor is not applied: on 1 px texture through the
+DH the two-column differences it measures fall below it on windows the fit reads honestly,
+``benchmark.cue_efficiency``: coverage 0.86 to 0 at 1.4 m, contrast 0.3.) A frame without any valid
+window has no DH signal: :func:`require_dh_signal` says so.
 """
 from __future__ import annotations
 
@@ -21,7 +25,7 @@ from em3d_core.errors import InputError
 from em3d_core.psf_stack import PSFStack, check_stack
 from em3d_core.runtime import map_parallel
 
-__all__ = ["likelihood_depth", "require_dh_signal", "NO_DH_SIGNAL", "OUT_OF_RANGE"]
+__all__ = ["likelihood_depth", "lit_share", "require_dh_signal", "MIN_LIT_SHARE", "NO_DH_SIGNAL", "OUT_OF_RANGE"]
 
 _CHUNK = 128  # windows per batch (bounds memory: 128 x 6 x 1.3k float32 per Fisher stack)
 
@@ -34,6 +38,13 @@ MAX_FREQ = 0.5
 #: above this frequency (cycles/pixel) the estimator groups the bins (3 x 3 blocks of the grid,
 #: :func:`em3d_core.dh_spectra.window_spectra`): the DH transfer is below 1e-4 of its peak there
 GROUP_ABOVE = 0.25
+
+#: least share of a window's pixels that must be lit for its fit to count. Windows over an empty
+#: background (read noise clipped at 0: less variance than the noise model, texture SNR ~ -0.7) or
+#: over an object's edge against it (a bright part beside a dark one: not a stationary texture)
+#: passed the null test with wrong depths, 52 and 7 of the 59 valid windows of generalization run
+#: gen1001-008 (a small textureless plane on nothing), z-scores 5-300
+MIN_LIT_SHARE = 0.95
 
 NO_DH_SIGNAL = ("no double-helix signal in this frame (every depth-cue window fails the null test): "
                 "is the camera file's PSF stack right, and does the frame come through the DH lens?")
@@ -101,9 +112,10 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
     lo, hi = (cal.z_min_m, cal.z_max_m) if cal is not None else (-np.inf, np.inf)
     reach = 3.0 * np.nan_to_num(sigma, nan=0.0)          # (a plane at the range's end stays whole)
     inside = (pos > 0.5) & (pos < spectra.n_depths - 1.5) & (raw + reach >= lo) & (raw - reach <= hi)
-    ok = inside & (llr > cfg.llr_threshold) & np.isfinite(sigma) & (sigma > 0)
     snr = texture_snr_grid(img, sv, su, win, gain_e_per_count=gain, read_noise_e=sensor.read_noise_e) if n \
         else np.zeros((gv, gu))
+    lit = lit_share(img, sv, su, win, camera.reconstruction.polarimetry.dark_fraction) if n else np.zeros((gv, gu))
+    ok = inside & (llr > cfg.llr_threshold) & np.isfinite(sigma) & (sigma > 0) & (lit >= MIN_LIT_SHARE)
     conf = np.clip(np.where(llr > 0, llr / (llr + cfg.llr_threshold), 0.0), 0.0, 1.0)
     centre = (win - 1) / 2 + offset_px
     nan = np.full((gv, gu), np.nan)
@@ -112,6 +124,20 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
                     centres_v=sv + centre, centres_u=su + centre, window_px=win, stride_px=stride,
                     threshold=float(cfg.llr_threshold), estimator="likelihood",
                     sigma_m=np.where(inside, sigma, np.nan), llr=llr)
+
+
+def lit_share(img: np.ndarray, starts_v: np.ndarray, starts_u: np.ndarray, win: int, dark_fraction: float
+              ) -> np.ndarray:
+    """(gv, gu) share of each ``win`` x ``win`` window's pixels above ``dark_fraction`` of the frame's
+    99.9th percentile (the polarimetry's signal rule, on the cue's intensity), from an integral image."""
+    x = np.asarray(img)
+    level = float(np.percentile(x[::4, ::4], 99.9))
+    lit = (x > dark_fraction * level).astype(np.int64)
+    c = np.zeros((x.shape[0] + 1, x.shape[1] + 1), np.int64)
+    np.cumsum(np.cumsum(lit, axis=0), axis=1, out=c[1:, 1:])
+    v0, u0 = np.asarray(starts_v)[:, None], np.asarray(starts_u)[None, :]
+    total = c[v0 + win, u0 + win] - c[v0, u0 + win] - c[v0 + win, u0] + c[v0, u0]
+    return total / float(win * win)
 
 
 OUT_OF_RANGE = ("every depth-cue window that holds a double-helix signal lies at an end of the PSF stack's "

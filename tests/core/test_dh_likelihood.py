@@ -20,7 +20,7 @@ from em3d_core.depth_cue import s0_sliding_sum
 from em3d_core.dh_likelihood import fit_windows
 from em3d_core.dh_spectra import window_spectra
 from em3d_core.errors import InputError
-from em3d_core.likelihood_cue import NO_DH_SIGNAL, likelihood_depth, require_dh_signal
+from em3d_core.likelihood_cue import MIN_LIT_SHARE, NO_DH_SIGNAL, likelihood_depth, lit_share, require_dh_signal
 from em3d_core.psf_stack import PSFStack
 
 WIN = 48
@@ -115,6 +115,39 @@ def test_null_frames_are_voids(stack, camera):
         with pytest.raises(InputError, match="no double-helix signal"):
             require_dh_signal(cue)
     assert "PSF stack" in NO_DH_SIGNAL
+
+
+def test_lit_share_counts_the_pixels_above_the_dark_level():
+    """The share of each window's pixels above dark_fraction of the 99.9th percentile equals a direct
+    count: a frame lit only in its left 40 columns, windows of 20 px every 10."""
+    img = np.zeros((60, 80))
+    img[:, :40] = 100.0
+    starts_v, starts_u = np.array([0, 10, 20]), np.array([0, 10, 20, 30, 40, 50])
+    got = lit_share(img, starts_v, starts_u, 20, 0.02)
+    want = np.array([[np.mean(img[v:v + 20, u:u + 20] > 2.0) for u in starts_u] for v in starts_v])
+    np.testing.assert_allclose(got, want)
+    np.testing.assert_allclose(got[0], [1, 1, 1, 0.5, 0, 0])
+
+
+def test_windows_over_an_unlit_background_are_voids(stack, camera):
+    """A DH-blurred textured plane over the left half of the frame and nothing (read noise clipped at 0)
+    on the right: no window that is not wholly lit has a depth, those on the plane keep theirs."""
+    rng = np.random.default_rng(5)
+    size = 5 * WIN // 2 + WIN + 2
+    raw = white_frame(rng, stack, 0.8, size, 1500.0, 0.3, camera)
+    g = camera.sensor.gain_e_per_count
+    half = size // 2
+    raw[:, half:] = np.clip(np.rint(rng.normal(0, camera.sensor.read_noise_e, (size, size - half)) / g), 0, None)
+    intensity = s0_sliding_sum(raw)
+    cue = likelihood_depth(intensity, camera, stack)
+    starts = np.rint(cue.centres_u - (WIN - 1) / 2 - 0.5).astype(int)
+    lit = lit_share(intensity, np.rint(cue.centres_v - (WIN - 1) / 2 - 0.5).astype(int), starts, WIN,
+                    camera.reconstruction.polarimetry.dark_fraction)
+    assert (lit < MIN_LIT_SHARE).any() and (lit >= MIN_LIT_SHARE).any()
+    assert not cue.valid[lit < MIN_LIT_SHARE].any()
+    assert cue.valid[lit >= MIN_LIT_SHARE].mean() > 0.6
+    ok = cue.valid
+    assert np.all(np.abs(cue.depth_m[ok] - 0.8) < 5 * cue.sigma_m[ok])
 
 
 def test_fit_windows_recovers_stack_depths(stack):
