@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from em3d_core.boundaries import MIN_GAP_REL, SLOPE_FACTOR, TOLERANCE_PX
 from em3d_core.io import atomic_path
 
 from benchmark.baselines import FLAT_METHODS
@@ -28,6 +29,8 @@ PAPER_GROUP_CLAIMS: dict[str, tuple[str, str, str, float, str]] = {
     "s18_skin_vs_rubber": ("Fig. S18b", "order_correct", "min", 1.0, "skin vs rubber: distinct n_s"),
 }
 EM3D_METHODS = ("em3d_paper", "em3d_improved")
+#: the runs of the paper's depth-continuity group (Fig. S13) start with this
+S13_PREFIX = "s13_"
 
 
 def _base(run_name: str) -> str:
@@ -85,8 +88,8 @@ def run_table(run: dict[str, Any]) -> list[str]:
     normal error) first, then a line naming the methods that recovered no shape."""
     lines = ["| method | dz/z (%) | relief error (mm) | relief / range (%) | normal median (deg) | "
              "< 11.25 / 22.5 / 30 deg (%) | azimuth correct (%) | azimuth claimed (%) | RMSE (mm) | "
-             "completeness (%) | n_s per object | time (s) |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "completeness (%) | boundary P / R / F (%) | n_s per object | time (s) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for m, row in run["methods"].items():
         f = row["flat"]
         ns = ", ".join(f"{o['name']} {_fmt(o.get('n_s'), 1, 3)} (true {_fmt(o.get('ior'), 1, 3)}, "
@@ -99,12 +102,39 @@ def run_table(run: dict[str, Any]) -> list[str]:
                      f"{_fmt(f.get('shape.normal_error_median_deg'), 1, 1)} | {within} | "
                      f"{_fmt(f.get('shape.azimuth_accuracy'), 100, 1)} | {_fmt(f.get('shape.azimuth_claimed'), 100, 0)} | "
                      f"{_fmt(f.get('depth.rmse_mm'), 1, 2)} | {_fmt(f.get('depth.completeness'), 100, 1)} | "
-                     f"{ns or '-'} | {_fmt(row.get('seconds'), 1, 2)} |")
+                     f"{_boundary_prf(f)} | {ns or '-'} | {_fmt(row.get('seconds'), 1, 2)} |")
     flat = [m for m, row in run["methods"].items() if row["flat"].get("shape.beats_flat") == 0.0
             and m not in FLAT_METHODS]
     if flat:
         lines += ["", "No shape recovered (relief error not below the flat plane at the true level): "
                   + ", ".join(METHOD_LABELS.get(m, m) for m in flat) + "."]
+    return lines
+
+
+def _boundary_prf(flat: dict[str, Any]) -> str:
+    """``P / R / F`` of the depth discontinuities in percent (``-`` for a method without segments)."""
+    return " / ".join(_fmt(flat.get(f"boundaries.{k}"), 100, 0) for k in ("precision", "recall", "f_score"))
+
+
+def discontinuity_table(summary: dict[str, Any]) -> list[str]:
+    """Markdown rows: the S13 runs (depth continuity, paper Fig. S13: names starting ``s13_``), per EM3D
+    method the DCD it reported and its depth-discontinuity precision, recall and F-score against the
+    truth (:func:`em3d_core.metrics.boundary_metrics`), with the truth's boundary pixels."""
+    runs = [r for r in summary["runs"] if r["name"].startswith(S13_PREFIX) and not r.get("error")]
+    if not runs:
+        return []
+    lines = ["| scene | method | DCD | truth boundary px | detected px | precision (%) | recall (%) | F (%) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for run in runs:
+        for m in EM3D_METHODS:
+            row = run["methods"].get(m)
+            if row is None:
+                continue
+            f = row.get("flat", {})
+            lines.append(f"| {run['name']} | {METHOD_LABELS.get(m, m)} | {_fmt(_value(row, 'dcd'), 1, 0)} | "
+                         f"{_fmt(f.get('boundaries.n_truth_px'), 1, 0)} | {_fmt(f.get('boundaries.n_detected_px'), 1, 0)} | "
+                         f"{_fmt(f.get('boundaries.precision'), 100, 1)} | {_fmt(f.get('boundaries.recall'), 100, 1)} | "
+                         f"{_fmt(f.get('boundaries.f_score'), 100, 1)} |")
     return lines
 
 
@@ -156,6 +186,13 @@ def write_report(path: Path, summary: dict[str, Any]) -> None:
                 "dz/z is the paper's normalized depth error, mean |Z - Z_true| / mean Z_true over the scored "
                 "pixels. The paper measured real frames; ours are simulated frames of scenes made to resemble "
                 "its figures.", ""] + claims + [""]
+    disc = discontinuity_table(s)
+    if disc:
+        out += ["## Depth discontinuities (Fig. S13)", "",
+                f"The segment boundaries of each method against the truth's depth discontinuities (a depth "
+                f"jump of over {100 * MIN_GAP_REL:g} % and {SLOPE_FACTOR:g} times what the local slope predicts), "
+                f"matched within {TOLERANCE_PX:g} sensor pixels. Precision is 100 % where nothing is cut; "
+                "recall is nan on a scene without a discontinuity.", ""] + disc + [""]
     if s.get("groups"):
         out += ["## Groups (n_s over poses and materials)", "",
                 "| group | kind | method | n_s spread | n_s by material | separation | order correct | material accuracy |",

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from em3d_core import boundaries as bnd
 from em3d_core.errors import InputError
 from em3d_core.io import read_exr, read_json
 
@@ -74,7 +75,8 @@ class Recon:
     normals : (H, W, 3) float or None; NaN where none.
     segments : per-segment dicts (``n_s``, ``material`` guess, ``pixels``, optional ``label`` and
         ``azimuth_resolved``: the method claims its azimuth ambiguity resolved there).
-    labels : (H, W) int or None, segment label per pixel (-1 none) matching ``segments[i]["label"]``.
+    labels : (H, W) int or None, segment label per pixel (0 none, as ``depth.exr`` stores it; -1 is
+        taken as none too) matching ``segments[i]["label"]``.
     """
 
     z: np.ndarray
@@ -501,6 +503,44 @@ def shape_metrics(recon: Recon, truth: Truth, *, errors: NormalErrors | None = N
     return out
 
 
+def boundary_metrics(recon: Recon, truth: Truth) -> dict[str, float]:
+    """The detected depth discontinuities (segment-label changes) against the truth's
+    (:mod:`em3d_core.boundaries`): precision, recall, F-score within :data:`~em3d_core.boundaries.TOLERANCE_PX`.
+
+    The truth map is drawn on the truth's own grid (``truth`` at sensor resolution, where the object
+    ids and depths are exact centre-ray values) and carried to the labels' grid by "any": a bin holds
+    a truth boundary when one crosses its footprint; a bin has a surface (is scored) when any of its
+    footprint has one (is a scored object's). The tolerance, in sensor pixels, becomes grid pixels by
+    the bin size, at least one grid pixel. A truth's objects with ``score = false`` bound scored ones
+    but are not scored among themselves; with no object list every object counts.
+
+    Returns
+    -------
+    dict ``precision``, ``recall``, ``f_score``, ``n_truth_px``, ``n_detected_px``
+    (:func:`~em3d_core.boundaries.boundary_score`; recall NaN on a truth without a boundary); every
+    value NaN for a reconstruction without a label map (nothing to score).
+    """
+    nan = float("nan")
+    if recon.labels is None:
+        return {"precision": nan, "recall": nan, "f_score": nan, "n_truth_px": nan, "n_detected_px": nan}
+    shape = tuple(recon.labels.shape)
+    surface = np.isfinite(truth.z) & (truth.z > 0)
+    listed = [int(o["id"]) for o in truth.objects if o.get("score", True)]
+    scored = np.isin(truth.object_id, listed) & surface if truth.objects else surface
+    t_map = bnd.truth_boundaries(truth.z, truth.object_id, scored)
+    if shape != truth.z.shape:
+        t_map, surface, scored = (_any_in_footprint(a, shape) for a in (t_map, surface, scored))
+    detected = bnd.label_boundaries(recon.labels, surface, scored)
+    sensor_px = truth.z.shape[1] / shape[1]
+    return bnd.boundary_score(detected, t_map, tolerance_px=max(1.0, bnd.TOLERANCE_PX / sensor_px))
+
+
+def _any_in_footprint(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """A bool map on a grid of ``shape`` (same field of view): set where any set pixel of ``a`` overlaps."""
+    frac, _ = resample_area(np.asarray(a, float), tuple(shape))
+    return np.nan_to_num(frac) > 0
+
+
 def score_arrays(recon: Recon, truth: Truth, *, min_zenith_deg: float = MIN_AZIMUTH_ZENITH_DEG
                  ) -> dict[str, Any]:
     """Every metric of ``em3d score`` for one reconstruction (see the module docstring).
@@ -512,7 +552,8 @@ def score_arrays(recon: Recon, truth: Truth, *, min_zenith_deg: float = MIN_AZIM
     dict with ``depth`` (:func:`depth_metrics`), ``shape`` (:func:`shape_metrics`), ``normals``
     (:func:`normal_metrics`), ``azimuth``
     (:func:`azimuth_accuracy`), ``objects`` (:func:`object_metrics`), ``material_accuracy`` (share of
-    objects with a named material identified correctly) and ``grid``.
+    objects with a named material identified correctly), ``boundaries`` (:func:`boundary_metrics`, on the
+    truth before resampling) and ``grid``.
     """
     shape = tuple(recon.z.shape)
     t = resample_truth(truth, shape)
@@ -532,6 +573,7 @@ def score_arrays(recon: Recon, truth: Truth, *, min_zenith_deg: float = MIN_AZIM
     verdicts = [o["material_verdict"] for o in objs if o["material_verdict"] != "n/a" and o["score"]]
     out["material_accuracy"] = (float(np.mean([v == "correct" for v in verdicts])) if verdicts
                                 else float("nan"))
+    out["boundaries"] = boundary_metrics(recon, truth)
     return out
 
 
@@ -676,7 +718,7 @@ def flat_metrics(metrics: dict[str, Any]) -> dict[str, float]:
     """The scalar metrics of :func:`score_arrays` as one flat dict (``depth.normalized_error``, ...)
     plus per-object ``objects.<name>.n_s`` etc., for tables and gates."""
     flat: dict[str, float] = {}
-    for group in ("depth", "shape", "normals", "azimuth"):
+    for group in ("depth", "shape", "normals", "azimuth", "boundaries"):
         for k, v in metrics.get(group, {}).items():
             flat[f"{group}.{k}"] = v
     flat["material_accuracy"] = metrics.get("material_accuracy", float("nan"))

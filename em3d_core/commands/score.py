@@ -6,6 +6,7 @@ from pathlib import Path
 import click
 import numpy as np
 
+from em3d_core.boundaries import TOLERANCE_PX
 from em3d_core.io import prepare_out_dir, write_json
 from em3d_core.metrics import as_float
 from em3d_core.metrics import score as score_dirs
@@ -33,6 +34,11 @@ def format_metrics(m: dict) -> str:
         lines.append(f"normals: mean {as_float(n['mean_deg']):.2f} deg  median {as_float(n['median_deg']):.2f} deg  {within}")
         lines.append(f"azimuth disambiguation: {100 * as_float(m['azimuth']['accuracy']):.1f} % of "
                      f"{m['azimuth']['n']} px")
+    if "boundaries" in m and np.isfinite(as_float(m["boundaries"]["precision"])):
+        b = m["boundaries"]
+        lines.append(f"depth discontinuities: precision {100 * as_float(b['precision']):.1f} %  recall "
+                     f"{100 * as_float(b['recall']):.1f} %  F {100 * as_float(b['f_score']):.1f} % "
+                     f"({b['n_detected_px']} detected, {b['n_truth_px']} truth boundary px; within {TOLERANCE_PX:g} px)")
     for o in (o for o in m.get("objects", []) if o.get("score", True)):
         dolp = (f", its DoLP's Eq.-2 index {as_float(o['n_s_dolp']):.3f}" if np.isfinite(as_float(o.get("n_s_dolp")))
                 else "")
@@ -57,7 +63,8 @@ def score(recon_dir: Path, truth_dir: Path, out: Path | None, force: bool, as_js
 
     Depth errors are over the scored pixels of the truth mask (metres; RMSE in mm); the normalized depth
     error is the paper's mean |dz| / mean z. The truth is area-averaged onto the reconstruction's grid
-    when the two differ.
+    when the two differ. Depth discontinuities: the segment boundaries against the truth's, precision,
+    recall and F-score within a tolerance of 2 sensor pixels.
     """
     m = score_dirs(recon_dir, truth_dir)
     target = (out or recon_dir) / "metrics.json"

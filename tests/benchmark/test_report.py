@@ -133,3 +133,27 @@ def test_the_run_table_names_the_methods_that_recovered_no_shape():
     assert "EM3D (improved)" not in lines[-1] and "oracle" not in lines[-1]
     run["methods"]["sfp_only"] = row(1.0)
     assert not any(line.startswith("No shape") for line in run_table(run))
+
+
+def test_the_s13_runs_get_a_depth_discontinuity_table_from_their_scores():
+    from benchmark.report import discontinuity_table, run_table
+
+    # a block before a wall, its segments the objects (F = 1), the paper method one segment (recall 0)
+    shape = (24, 32)
+    z = np.where(np.arange(32)[None, :] < 16, 0.6, 0.7) * np.ones((24, 1))
+    ids = np.where(np.arange(32)[None, :] < 16, 0, 1) * np.ones((24, 1), int)
+    truth = Truth(z=z, normals=np.zeros(shape + (3,)), object_id=ids, mask=np.ones(shape, bool),
+                  objects=[{"id": 0, "name": "block"}, {"id": 1, "name": "wall"}])
+
+    def row(labels):
+        m = score_arrays(Recon(z=z, labels=labels), truth)
+        return {"flat": flat_metrics(m), "metrics": m, "info": {"dcd": 3}, "seconds": 0.1}
+    run = {"name": "s13_block", "methods": {"em3d_improved": row(ids + 1), "em3d_paper": row(np.ones(shape, int))}}
+    lines = discontinuity_table({"runs": [run, {"name": "tilted_plane", "methods": run["methods"]}]})
+    assert len(lines) == 4 and all("s13_block" in line for line in lines[2:])     # S13 runs only
+    improved = next(line for line in lines if "improved" in line)
+    paper = next(line for line in lines if "improved" not in line and "s13_block" in line)
+    assert "| 48 | 48 | 100.0 | 100.0 | 100.0 |" in improved
+    assert "| 48 | 0 | 100.0 | 0.0 | 0.0 |" in paper
+    assert "100 / 100 / 100" in next(line for line in run_table(run) if line.startswith("| EM3D (improved)"))
+    assert discontinuity_table({"runs": [{"name": "tilted_plane", "methods": {}}]}) == []

@@ -406,3 +406,42 @@ def test_em3d_score_reports_the_flat_planes_relief(tmp_path):
     own = float(np.std(z32[t.mask])) * 1e3
     assert m["shape"]["relief_error_mm"] == pytest.approx(own, rel=1e-4)
     assert f"relief error {own:.2f} mm" in res.output
+
+
+# ------------------------------------------------------------------------------------------ boundaries
+def _block_before_wall_truth(shape=(40, 64), edge=30, scored=(True, True)):
+    """A block (id 0, 0.6 m, columns < ``edge``) 10 cm before a wall (id 1, 0.7 m), the top rows nothing."""
+    z = np.where(np.arange(shape[1])[None, :] < edge, 0.6, 0.7) * np.ones((shape[0], 1))
+    ids = np.where(np.arange(shape[1])[None, :] < edge, 0, 1) * np.ones((shape[0], 1), int)
+    z[:4], ids[:4] = np.nan, -1
+    objects = [{"id": 0, "name": "block", "score": scored[0]}, {"id": 1, "name": "wall", "score": scored[1]}]
+    n = _tilted_normals(shape, np.zeros(shape), np.zeros(shape))
+    return Truth(z=z, normals=n, object_id=ids, mask=ids >= 0, objects=objects)
+
+
+def test_score_arrays_scores_the_label_boundaries_at_the_truth_and_binned_grids():
+    t = _block_before_wall_truth()
+    labels = np.where(t.object_id >= 0, t.object_id + 1, 0)      # the segments are the objects
+    m = score_arrays(Recon(z=t.z, labels=labels), t)
+    b = m["boundaries"]
+    assert b["precision"] == 1.0 and b["recall"] == 1.0 and b["f_score"] == 1.0
+    assert b["n_truth_px"] == 2 * 36 and b["n_detected_px"] == 2 * 36     # the step line, both sides
+    assert flat_metrics(m)["boundaries.f_score"] == 1.0
+    # a reconstruction on 2 x 2 bins: the truth map is carried to its grid, the labels still match
+    m2 = score_arrays(Recon(z=t.z[::2, ::2], labels=labels[::2, ::2]), t)
+    assert m2["grid"]["resampled"] and m2["boundaries"]["f_score"] == 1.0
+    # the label edge 2 sensor pixels (one bin) off is within the 2 px tolerance, 6 (three bins) beyond it
+    for shift, f_score in ((2, 1.0), (6, 0.0)):
+        off = np.where(t.object_id >= 0, np.where(np.arange(64)[None, :] < 30 + shift, 1, 2), 0)[::2, ::2]
+        assert score_arrays(Recon(z=t.z[::2, ::2], labels=off), t)["boundaries"]["f_score"] == f_score
+
+
+def test_boundaries_count_only_where_an_object_is_scored_and_need_labels():
+    t = _block_before_wall_truth(scored=(False, False))
+    labels = np.where(t.object_id >= 0, t.object_id + 1, 0)
+    b = score_arrays(Recon(z=t.z, labels=labels), t)["boundaries"]
+    assert b["n_truth_px"] == 0 and b["n_detected_px"] == 0 and np.isnan(b["recall"])
+    one = score_arrays(Recon(z=t.z, labels=labels), _block_before_wall_truth(scored=(False, True)))
+    assert one["boundaries"]["f_score"] == 1.0                    # the wall scored: the block's contour counts
+    none = score_arrays(Recon(z=t.z), t)["boundaries"]
+    assert all(np.isnan(v) for v in none.values())                # no label map: nothing to score
