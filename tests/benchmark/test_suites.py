@@ -66,6 +66,50 @@ def test_scene_files_validate_and_frame_their_objects(path: Path):
     assert cam.sensor.roi[2] * cam.sensor.roi[3] < cam.sensor.width_px * cam.sensor.height_px
 
 
+def test_the_s13_discontinuity_scenes_hold_their_geometry():
+    """The issue-20 scenes place their discontinuity where their descriptions say: each step's block
+    stands flush on its wall with its front face 5 / 20 / 100 mm before it and its edge on the optical
+    axis; the box stands on the table top (its bottom face in the top's plane) behind the front edge; the
+    rod and the cup stand clear of what is behind them."""
+    pytest.importorskip("mitsuba")
+    import trimesh
+
+    from em3d_sim.mitsuba_scene import object_rotation
+    from em3d_sim.scene import load_scene
+
+    def objects(stem):
+        return {o.name: o for o in load_scene(SCENES_DIR / f"{stem}.toml").objects}
+
+    for h_mm in (5, 20, 100):
+        o = objects(f"s13_step_{h_mm}mm")
+        block, wall = o["block"], o["wall"]
+        assert block.position[2] + block.size[2] / 2 == pytest.approx(wall.position[2], abs=1e-12)
+        assert wall.position[2] - (block.position[2] - block.size[2] / 2) == pytest.approx(h_mm * 1e-3, abs=1e-12)
+        assert block.position[0] + block.size[0] / 2 == pytest.approx(0.0, abs=1e-12)
+        assert block.score and wall.score
+    o = objects("s13_box_on_table")
+    table, box = o["table"], o["box"]
+    r = object_rotation(table.rotation_deg)[:3, :3]
+    assert np.allclose(r, object_rotation(box.rotation_deg)[:3, :3])
+    up = r @ np.array([0.0, -1.0, 0.0])                          # the table top's normal, camera frame
+    assert up[2] < 0 and up[1] < 0                               # toward the camera, and up: seen from above
+    top = np.asarray(table.position) + r @ np.array([0.0, -table.size[1] / 2, 0.0])
+    bottom = np.asarray(box.position) + r @ np.array([0.0, box.size[1] / 2, 0.0])
+    assert np.dot(bottom - top, up) == pytest.approx(0.0, abs=1e-6)     # the box stands on the top
+    edge = np.asarray(table.position) + r @ np.array([0.0, -table.size[1] / 2, -table.size[2] / 2])
+    assert np.allclose(edge, [0.0, -0.002, 0.6], atol=1e-5)              # the front edge through the window
+    front = np.asarray(box.position) + r @ np.array([0.0, box.size[1] / 2, -box.size[2] / 2])
+    assert np.dot(front - edge, r @ np.array([0.0, 0.0, 1.0])) == pytest.approx(0.003, abs=1e-5)
+    assert o["wall"].position[2] > edge[2] + 0.25
+    o = objects("s13_thin_rod")
+    assert o["rod"].radius == 0.001 and o["plane"].position[2] - o["rod"].position[2] == pytest.approx(0.05)
+    o = objects("s13_cup_before_wall")
+    cup = o["cup"]
+    v = trimesh.load(cup.path, force="mesh").vertices
+    v = (v - (v.min(0) + v.max(0)) / 2) @ object_rotation(cup.rotation_deg)[:3, :3].T + np.asarray(cup.position)
+    assert v[:, 2].max() < o["wall"].position[2] - 0.04          # the whole cup at least 4 cm before the wall
+
+
 def test_apply_changes_walks_tables_and_arrays():
     data = tomllib.loads((SCENES_DIR / "fig3a_cardboard_corner.toml").read_text())
     out = apply_changes(data, {"objects.0.position.2": 0.8, "objects.0.material.ior": 1.6, "render.spp": 2,
