@@ -273,7 +273,7 @@ def describe_scene(scene: dict[str, Any], image_feature_px: float) -> str:
 
     ``"768 px; sphere plastic(n 1.52) 0.83 m image:brick 1.2 mm c0.35; box glass 1.41 m; + wall"``
     (texture feature size in mm, for an image ``image_feature_px`` of its pixels; ``c`` its contrast;
-    a library material by its name).
+    a library material by its name; the block of a discontinuity sample's step as ``step H mm``).
     """
     from em3d_sim.dataset.randomize import image_width_px
 
@@ -288,7 +288,8 @@ def describe_scene(scene: dict[str, Any], image_feature_px: float) -> str:
             mdesc, tex = mat, None
         else:
             mdesc, tex = f"{mat['model']}(n {mat['ior']:.2f})", mat.get("texture")
-        d = f"{obj['shape']} {mdesc} {obj['position'][2]:.2f} m"
+        shape = f"step {obj['size'][2] * 1e3:.0f} mm" if obj.get("name") == "step" else obj["shape"]
+        d = f"{shape} {mdesc} {obj['position'][2]:.2f} m"
         if tex:
             feature_m = tex["scale_m"]
             kind = tex["kind"]

@@ -24,6 +24,7 @@ MESH_KINDS = ("blob", "torus", "capsule", "cone")
 MATERIAL_MODELS = ("diffuse_polarized", "plastic")
 LIGHT_KINDS = ("floodlight", "ambient", "sun")
 TEXTURE_KINDS = ("noise", "checker", "image")
+DISCONTINUITY_KINDS = ("step", "before_plane")
 MIN_DISTANCE_M, MAX_DISTANCE_M = 0.5, 1.8   # the camera's working range (paper: 0.5-1.8 m)
 
 Range = tuple[float, float]
@@ -135,6 +136,25 @@ class BackgroundConfig:
 
 
 @dataclass(frozen=True)
+class DiscontinuityConfig:
+    """Samples laid out as a depth discontinuity instead of the random objects: a ``step`` (a block
+    standing flush on a plane, its front face ``step_height_m`` before it, its edge across the window) or
+    an object ``before_plane`` (its bounding sphere ``gap_m`` before a plane). Whether a sample is one is
+    drawn from a stream of its own, so that at ``probability`` 0 every sample is drawn as without it."""
+
+    probability: float = 0.0
+    kinds: tuple[str, ...] = DISCONTINUITY_KINDS
+    step_height_m: Range = (0.005, 0.1)
+    gap_m: Range = (0.005, 0.2)
+
+    def validate(self, where: str) -> None:
+        _scalar(self.probability, f"{where}.probability", lo=0.0, hi=1.0)
+        _choices(self.kinds, DISCONTINUITY_KINDS, f"{where}.kinds")
+        _range(self.step_height_m, f"{where}.step_height_m", lo=0.0, hi=1.0, open_lo=True)
+        _range(self.gap_m, f"{where}.gap_m", lo=0.0, hi=1.0, open_lo=True)
+
+
+@dataclass(frozen=True)
 class LightsConfig:
     """Light kinds, count and intensities (the first light is the camera's floodlight)."""
 
@@ -170,6 +190,7 @@ class DatasetConfig:
     objects: ObjectsConfig = field(default_factory=ObjectsConfig)
     materials: MaterialsConfig = field(default_factory=MaterialsConfig)
     background: BackgroundConfig = field(default_factory=BackgroundConfig)
+    discontinuity: DiscontinuityConfig = field(default_factory=DiscontinuityConfig)
     lights: LightsConfig = field(default_factory=LightsConfig)
     exposure: ExposureConfig = field(default_factory=ExposureConfig)
 
@@ -225,16 +246,23 @@ def config_to_dict(cfg: DatasetConfig) -> dict[str, Any]:
 #: dataset's identity (its configuration hash) leaves them out while they hold these values
 OPTIONAL_KEYS: dict[tuple[str, str], Any] = {("camera", "window_choices_px"): [],
                                              ("materials", "texture_images"): [],
-                                             ("materials", "texture_image_feature_px"): 8.0}
+                                             ("materials", "texture_image_feature_px"): 8.0,
+                                             ("discontinuity", "probability"): 0.0,
+                                             ("discontinuity", "kinds"): list(DISCONTINUITY_KINDS),
+                                             ("discontinuity", "step_height_m"): [0.005, 0.1],
+                                             ("discontinuity", "gap_m"): [0.005, 0.2]}
 
 
 def config_identity(cfg: DatasetConfig) -> dict[str, Any]:
-    """:func:`config_to_dict` without the :data:`OPTIONAL_KEYS` that hold their neutral values, so a
-    configuration that uses none of them hashes as it did before they existed."""
+    """:func:`config_to_dict` without the :data:`OPTIONAL_KEYS` that hold their neutral values (and
+    without a table they leave empty), so a configuration that uses none of them hashes as it did
+    before they existed."""
     d = config_to_dict(cfg)
     for (table_name, key), neutral in OPTIONAL_KEYS.items():
         if d[table_name][key] == neutral:
             del d[table_name][key]
+            if not d[table_name]:
+                del d[table_name]
     return d
 
 

@@ -50,6 +50,12 @@ def window_seed_sequence(dataset_seed: int, index: int) -> np.random.SeedSequenc
     return np.random.SeedSequence(int(dataset_seed), spawn_key=(int(index), 2))
 
 
+def discontinuity_seed_sequence(dataset_seed: int, index: int) -> np.random.SeedSequence:
+    """The stream of sample ``index``'s discontinuity layout (``[discontinuity]``): the fourth child of
+    its stream, so that a configuration without discontinuities draws its samples as before."""
+    return np.random.SeedSequence(int(dataset_seed), spawn_key=(int(index), 3))
+
+
 def sample_id(index: int) -> str:
     """Folder name and manifest id of sample ``index``."""
     return f"sample_{int(index):06d}"
@@ -144,10 +150,14 @@ def randomize_sample(cfg: DatasetConfig, index: int, *, library: tuple[str, ...]
     aspect = roi[3] / roi[2]
 
     oc = cfg.objects
-    n_obj = int(rng.integers(oc.count[0], oc.count[1] + 1))
     objects: list[dict[str, Any]] = []
     meshes: dict[str, dict[str, Any]] = {}
     textures: dict[str, str] = {}
+    dc = cfg.discontinuity
+    disc_rng = np.random.default_rng(discontinuity_seed_sequence(cfg.seed, index)) if dc.probability > 0 else None
+    if disc_rng is not None and disc_rng.uniform() < dc.probability:
+        objects = _discontinuity_objects(cfg, disc_rng, roi, axis, f_px, lib, textures)
+    n_obj = 0 if objects else int(rng.integers(oc.count[0], oc.count[1] + 1))
     for i in range(n_obj):
         z = float(rng.uniform(*oc.distance_m))
         fov = roi[2] * z / f_px                               # field width at depth z (m)
@@ -184,7 +194,7 @@ def randomize_sample(cfg: DatasetConfig, index: int, *, library: tuple[str, ...]
         objects.append(obj)
 
     bc = cfg.background
-    if rng.uniform() < bc.probability:
+    if n_obj and rng.uniform() < bc.probability:      # a discontinuity layout has its own plane
         zw = max(o["position"][2] for o in objects) + float(rng.uniform(*bc.gap_m))
         fov = roi[2] * zw / f_px
         wall_mat: dict[str, Any] = {"model": "diffuse_polarized", "ior": float(rng.uniform(*bc.ior)),
@@ -218,6 +228,81 @@ def randomize_sample(cfg: DatasetConfig, index: int, *, library: tuple[str, ...]
     }
     return {"id": sample_id(index), "index": int(index), "seed": sim_seed, "scene": scene, "meshes": meshes,
             "textures": textures}
+
+
+#: the shapes of a ``before_plane`` object (those of ``objects.shapes`` among them; all four if none)
+BEFORE_PLANE_SHAPES = ("sphere", "box", "cylinder", "disk")
+
+
+def _discontinuity_objects(cfg: DatasetConfig, rng: np.random.Generator, roi: tuple[int, int, int, int],
+                           axis: np.ndarray, f_px: float, library: tuple[str, ...],
+                           textures: dict[str, str]) -> list[dict[str, Any]]:
+    """The two scored objects of a discontinuity sample, drawn from ``rng`` (its own stream).
+
+    A textured-or-not plane facing the camera at a depth from ``objects.distance_m``, centred on the
+    window's axis and three fields wide, and before it either
+
+    - ``step``: a block (two fields square, ``discontinuity.step_height_m`` deep, log-uniform) standing
+      flush on the plane, its edge crossing the window at up to ``objects.lateral_fraction`` of the
+      field from the centre, in any direction (the block turned about z; the plane moved back where the
+      front face would come nearer than the working range); or
+    - ``before_plane``: a sphere, box, cylinder or disk sized and turned as the random objects are, its
+      bounding sphere ``discontinuity.gap_m`` (log-uniform) before the plane, its centre within
+      ``objects.lateral_fraction`` of the field from the axis. Where its front would come nearer than the
+      working range, object and plane move back together.
+
+    Materials are drawn as the random objects' (:func:`_material`).
+    """
+    oc, dc = cfg.objects, cfg.discontinuity
+    aspect = roi[3] / roi[2]
+    kind = str(dc.kinds[int(rng.integers(len(dc.kinds)))])
+    zp = float(rng.uniform(*oc.distance_m))
+    if kind == "step":
+        h = _log_uniform(rng, dc.step_height_m)
+        zp = max(zp, oc.distance_m[0] + h)                     # the front face within the working range
+        fov = roi[2] * zp / f_px
+        a = float(rng.uniform(-180.0, 180.0))                  # the edge's normal in the image plane
+        n = np.array([math.cos(math.radians(a)), math.sin(math.radians(a))])
+        offset = float(rng.uniform(-oc.lateral_fraction, oc.lateral_fraction)) * fov
+        side = 2.0 * fov
+        centre = axis * zp + (offset - side / 2) * n           # the block's +x face on the edge line
+        front = {"name": "step", "shape": "box", "size": [side, side, h],
+                 "position": [float(centre[0]), float(centre[1]), zp - h / 2], "rotation_deg": [0.0, 0.0, a]}
+    else:
+        shapes = tuple(s for s in oc.shapes if s in BEFORE_PLANE_SHAPES) or BEFORE_PLANE_SHAPES
+        shape = str(shapes[int(rng.integers(len(shapes)))])
+        fov = roi[2] * zp / f_px
+        size = float(rng.uniform(*oc.size_fraction)) * fov
+        front = {"name": "object", "shape": shape}
+        if shape in ("sphere", "disk"):
+            front["radius"] = size / 2
+            extent = size / 2
+        elif shape == "box":
+            dims = [float(size * v) for v in rng.uniform(0.5, 1.0, size=3)]
+            front["size"] = dims
+            extent = float(np.linalg.norm(dims)) / 2
+        else:
+            r, hc = float(size / 2 * rng.uniform(0.4, 1.0)), float(size * rng.uniform(0.6, 1.2))
+            front.update(radius=r, height=hc)
+            extent = math.hypot(r, hc / 2)
+        gap = _log_uniform(rng, dc.gap_m)
+        zp = max(zp, oc.distance_m[0] + 2 * extent + gap)
+        z = zp - gap - extent
+        lateral = rng.uniform(-oc.lateral_fraction, oc.lateral_fraction, size=2) * fov * np.array([1.0, aspect])
+        if shape == "disk":
+            tilt = rng.uniform(-oc.tilt_deg, oc.tilt_deg, size=2)
+            rot = [float(tilt[0]), float(tilt[1]), float(rng.uniform(-180, 180))]
+        else:
+            rot = [float(v) for v in rng.uniform(-180, 180, size=3)]
+        front.update(position=[float(axis[0] * z + lateral[0]), float(axis[1] * z + lateral[1]), z],
+                     rotation_deg=rot)
+    front["material"] = _material(cfg, rng, library, textures)
+    front["score"] = True
+    fov = roi[2] * zp / f_px
+    plane = {"name": "plane", "shape": "plane", "size": [3.0 * fov, 3.0 * fov * aspect],
+             "position": [float(axis[0] * zp), float(axis[1] * zp), zp], "rotation_deg": [0.0, 0.0, 0.0],
+             "material": _material(cfg, rng, library, textures), "score": True}
+    return [front, plane]
 
 
 def _log_uniform(rng: np.random.Generator, r: tuple[float, float]) -> float:

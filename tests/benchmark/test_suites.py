@@ -148,7 +148,7 @@ def test_generated_runs_are_the_randomizer_s_scenes_fixed_by_their_seed():
     from em3d_core.io import read_toml
 
     suites = {name: load_suite(name) for name in GENERALIZATION}
-    assert [len(suites[n].runs) for n in GENERALIZATION] == [40, 40, 6]
+    assert [len(suites[n].runs) for n in GENERALIZATION] == [50, 50, 6]     # 40 + 10 discontinuities
     again = load_suite("generalization")
     assert [r.scene_json for r in again.runs] == [r.scene_json for r in suites["generalization"].runs]
     data = read_toml(CONFIG_DIR / "generalization.toml")
@@ -169,6 +169,26 @@ def test_generated_runs_are_the_randomizer_s_scenes_fixed_by_their_seed():
         assert mine == theirs
     scenes = [{r.scene_json for r in suites[n].runs} for n in GENERALIZATION]
     assert not (scenes[0] & scenes[1]) and not (scenes[0] & scenes[2]) and not (scenes[1] & scenes[2])
+    # the discontinuity family: the same configuration at its own seed with every sample a discontinuity
+    disc = config_from_dict({**data, "seed": 1101, "discontinuity": {"probability": 1.0}})
+    for k in (0, 9):
+        run = suites["generalization"].runs[40 + k]
+        assert run.name == f"disc1101-{k:03d}"
+        mine, theirs = json.loads(run.scene_json), randomize_sample(disc, k)["scene"]
+        assert mine["objects"][-1]["name"] == "plane" and mine["objects"] == _with_sources(theirs, disc, k)
+
+
+def _with_sources(objects_scene, cfg, k):
+    """The objects of a randomized scene with each image texture named by its source file."""
+    from em3d_sim.dataset.randomize import randomize_sample
+
+    textures = randomize_sample(cfg, k)["textures"]
+    out = json.loads(json.dumps(objects_scene["objects"]))
+    for o in out:
+        tex = o["material"].get("texture") if isinstance(o["material"], dict) else None
+        if tex and tex["kind"] == "image":
+            tex["path"] = textures[tex["path"]]
+    return out
 
 
 def test_generalization_suite_spans_the_issue_s_ranges():
@@ -199,7 +219,7 @@ def test_generalization_suite_spans_the_issue_s_ranges():
                 models.add(o.material.model)
                 assert 0.5 <= o.position[2] <= 1.8
                 u, v, _ = K @ np.asarray(o.position) / o.position[2]     # the centre is in the window
-                assert 0 <= u < w and 0 <= v < h
+                assert 0 <= u < w and 0 <= v < h or o.name == "step"    # (a step's edge is, its centre not)
                 if o.shape == "plane":
                     assert max(abs(a) for a in od["rotation_deg"][:2]) <= 60.0
                 tex = od["material"].get("texture") if isinstance(od["material"], dict) else None

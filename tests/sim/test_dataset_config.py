@@ -225,10 +225,62 @@ def test_the_optional_keys_at_their_neutral_values_leave_a_dataset_identity_as_i
 
     ident = config_identity(DatasetConfig())
     for table_name, key in OPTIONAL_KEYS:
-        assert key not in ident[table_name]
+        assert key not in ident.get(table_name, {})
         assert key in config_to_dict(DatasetConfig())[table_name]
+    assert "discontinuity" not in ident                      # a table of optional keys only goes with them
     used = config_from_dict({"camera": {"window_choices_px": [[256, 256]]}})
     assert config_identity(used)["camera"]["window_choices_px"] == [[256, 256]]
+
+
+def test_discontinuity_samples_are_steps_and_objects_before_a_plane_from_a_stream_of_their_own() -> None:
+    """probability 0 draws the scenes of a config without the table; probability 1 makes every sample a
+    step (a block flush on its plane, its height in range, its edge across the window) or an object
+    whose bounding sphere stands the drawn gap before the plane; both kinds come, deterministically;
+    at 0.5 the samples that are no discontinuity are those of the plain configuration."""
+    from em3d_sim.dataset.randomize import _camera
+
+    base = load_config(seed=31)
+    off = config_from_dict({"seed": 31, "discontinuity": {"probability": 0.0, "kinds": ["step"]}})
+    assert [randomize_sample(off, k) for k in range(8)] == [randomize_sample(base, k) for k in range(8)]
+    cfg = config_from_dict({"seed": 31, "camera": {"window_px": [512, 512]}, "discontinuity": {"probability": 1.0}})
+    f_px = _camera(cfg.camera.preset).focal_px
+    kinds = set()
+    for k in range(24):
+        scene = randomize_sample(cfg, k)["scene"]
+        assert scene == randomize_sample(cfg, k)["scene"]
+        front, plane = scene["objects"]
+        assert front["score"] and plane["score"] and plane["rotation_deg"] == [0.0, 0.0, 0.0]
+        zp = plane["position"][2]
+        assert 0.5 <= zp <= 1.8 + 0.4
+        if front["name"] == "step":
+            kinds.add("step")
+            h = front["size"][2]
+            assert 0.005 <= h <= 0.1 and front["position"][2] + h / 2 == pytest.approx(zp, abs=1e-12)
+            assert zp - h >= 0.5 - 1e-12
+            # the block's edge (its +x face, turned about z) passes within a quarter field of the window centre
+            a = np.radians(front["rotation_deg"][2])
+            n = np.array([np.cos(a), np.sin(a)])
+            edge = np.asarray(front["position"][:2]) + front["size"][0] / 2 * n
+            fov = scene["camera"]["roi"][2] * zp / f_px
+            centre = np.asarray(plane["position"][:2])
+            assert abs(np.dot(edge - centre, n)) <= 0.25 * fov + 1e-12
+        else:
+            kinds.add("before_plane")
+            assert front["shape"] in ("sphere", "box", "cylinder", "disk")
+            extent = (front["radius"] if front["shape"] in ("sphere", "disk") else
+                      np.linalg.norm(front["size"]) / 2 if front["shape"] == "box" else
+                      np.hypot(front["radius"], front["height"] / 2))
+            gap = zp - front["position"][2] - extent
+            assert 0.005 - 1e-12 <= gap <= 0.2 + 1e-12 and front["position"][2] - extent >= 0.5 - 1e-12
+    assert kinds == {"step", "before_plane"}
+    half = config_from_dict({"seed": 31, "camera": {"window_px": [512, 512]}, "discontinuity": {"probability": 0.5}})
+    plain = config_from_dict({"seed": 31, "camera": {"window_px": [512, 512]}})
+    mixed = [randomize_sample(half, k) for k in range(24)]
+    disc = [m for m in mixed if m["scene"]["objects"][-1]["name"] == "plane"]
+    assert 0 < len(disc) < 24
+    for k, m in enumerate(mixed):
+        if m not in disc:
+            assert m == randomize_sample(plain, k)
 
 
 def test_window_choices_come_from_a_stream_of_their_own() -> None:
