@@ -17,11 +17,15 @@ root of the distance to the limb, reaches at most 1 / (sqrt 2 - 1) = 2.41 betwee
 an object before a wall or a step has flat flanks (ratio unbounded).
 
 Two objects touching at the same depth are no discontinuity, even on a steep surface (a box standing
-on a table seen at a grazing angle: the table's own slope per pixel exceeds the gap threshold, not
-the slope factor), nor is a crease (its pair difference lies between its flanks'). Pairs with nothing on one side (the background at
+on a table seen at a grazing angle: the table's own slope per pixel may exceed the gap threshold, not
+the slope factor), nor is a crease (its pair difference lies between its flanks'). A surface seen so
+obliquely that it spans several pixels of steep, even depth is continuous too (its pairs match their
+flanks: a block's riser seen from the side, wider than a pixel); a riser of one pixel is part of the
+jump. Pairs with nothing on one side (the background at
 infinity, a pixel no surface covers) are not scored: the edge of a silhouette against nothing is the
 edge of the signal, not a depth discontinuity a detector is asked to place. Only pairs touching a
-scored object (``scored``: the pixels of objects with ``score = true``) count.
+scored object (``scored``: the pixels of objects with ``score = true``) count; the simulator's mask
+is not used for this, as it leaves out the mixed pixels, which are those along the discontinuities.
 
 **Score** (:func:`boundary_score`): the detected boundaries are where the reconstruction's segment
 label changes between 4-neighbours that are both labelled (label > 0; 0 and -1 mean none). Each is

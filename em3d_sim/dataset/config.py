@@ -138,7 +138,8 @@ class BackgroundConfig:
 @dataclass(frozen=True)
 class DiscontinuityConfig:
     """Samples laid out as a depth discontinuity instead of the random objects: a ``step`` (a block
-    standing flush on a plane, its front face ``step_height_m`` before it, its edge across the window) or
+    standing flush on a plane, its front face ``step_height_m`` before it, its edge through the optical
+    axis, which the window holds) or
     an object ``before_plane`` (its bounding sphere ``gap_m`` before a plane). Whether a sample is one is
     drawn from a stream of its own, so that at ``probability`` 0 every sample is drawn as without it."""
 

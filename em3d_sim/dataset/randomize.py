@@ -230,6 +230,8 @@ def randomize_sample(cfg: DatasetConfig, index: int, *, library: tuple[str, ...]
             "textures": textures}
 
 
+#: a step's edge runs from the optical axis toward the window's centre, turned by at most this (degrees)
+STEP_EDGE_JITTER_DEG = 30.0
 #: the shapes of a ``before_plane`` object (those of ``objects.shapes`` among them; all four if none)
 BEFORE_PLANE_SHAPES = ("sphere", "box", "cylinder", "disk")
 
@@ -243,9 +245,12 @@ def _discontinuity_objects(cfg: DatasetConfig, rng: np.random.Generator, roi: tu
     window's axis and three fields wide, and before it either
 
     - ``step``: a block (two fields square, ``discontinuity.step_height_m`` deep, log-uniform) standing
-      flush on the plane, its edge crossing the window at up to ``objects.lateral_fraction`` of the
-      field from the centre, in any direction (the block turned about z; the plane moved back where the
-      front face would come nearer than the working range); or
+      flush on the plane, its edge through the optical axis (the block turned about
+      z), so that its riser is seen edge-on: a riser seen obliquely is a sliver of steep surface, which
+      the truth of depth discontinuities (em3d_core.boundaries) calls continuous where it is wider than
+      a pixel. The edge runs toward the window's centre, within :data:`STEP_EDGE_JITTER_DEG`, so that
+      it crosses the window (which holds the axis) near its middle. The plane moves back where the
+      front face would come nearer than the working range; or
     - ``before_plane``: a sphere, box, cylinder or disk sized and turned as the random objects are, its
       bounding sphere ``discontinuity.gap_m`` (log-uniform) before the plane, its centre within
       ``objects.lateral_fraction`` of the field from the axis. Where its front would come nearer than the
@@ -261,11 +266,15 @@ def _discontinuity_objects(cfg: DatasetConfig, rng: np.random.Generator, roi: tu
         h = _log_uniform(rng, dc.step_height_m)
         zp = max(zp, oc.distance_m[0] + h)                     # the front face within the working range
         fov = roi[2] * zp / f_px
-        a = float(rng.uniform(-180.0, 180.0))                  # the edge's normal in the image plane
+        # the edge's normal in the image plane: the edge runs from the optical axis toward the window's
+        # centre (where the window sits off the sensor centre), turned by up to STEP_EDGE_JITTER_DEG,
+        # the block on either side; any direction for a centred window
+        a = float(rng.uniform(-STEP_EDGE_JITTER_DEG, STEP_EDGE_JITTER_DEG)) + 180.0 * float(rng.integers(2))
+        a += math.degrees(math.atan2(axis[1], axis[0])) + 90.0 if np.hypot(*axis) > 1e-9 else 180.0 * rng.uniform()
+        a = (a + 180.0) % 360.0 - 180.0
         n = np.array([math.cos(math.radians(a)), math.sin(math.radians(a))])
-        offset = float(rng.uniform(-oc.lateral_fraction, oc.lateral_fraction)) * fov
         side = 2.0 * fov
-        centre = axis * zp + (offset - side / 2) * n           # the block's +x face on the edge line
+        centre = -side / 2 * n                                 # the block's +x face holds the optical axis
         front = {"name": "step", "shape": "box", "size": [side, side, h],
                  "position": [float(centre[0]), float(centre[1]), zp - h / 2], "rotation_deg": [0.0, 0.0, a]}
     else:

@@ -220,6 +220,9 @@ def test_generalization_suite_spans_the_issue_s_ranges():
                 assert 0.5 <= o.position[2] <= 1.8
                 u, v, _ = K @ np.asarray(o.position) / o.position[2]     # the centre is in the window
                 assert 0 <= u < w and 0 <= v < h or o.name == "step"    # (a step's edge is, its centre not)
+                if o.name == "step":                                    # its edge holds the optical axis
+                    cu, cv, _ = K @ np.array([0.0, 0.0, 1.0])
+                    assert 0 <= cu <= w and 0 <= cv <= h
                 if o.shape == "plane":
                     assert max(abs(a) for a in od["rotation_deg"][:2]) <= 60.0
                 tex = od["material"].get("texture") if isinstance(od["material"], dict) else None

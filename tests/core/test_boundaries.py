@@ -193,3 +193,19 @@ def test_unlabelled_pixels_and_unjudged_pairs_are_no_detection():
     surface = np.arange(W)[None, :] >= 20 * np.ones((H, 1), int)
     assert not label_boundaries(labels, surface).any()
     assert label_boundaries(labels, np.ones(z.shape, bool)).sum() == 2 * H
+
+
+def test_a_riser_of_one_pixel_is_part_of_the_step_and_a_wide_one_a_continuous_surface():
+    # a block's front face (0.6 m, columns < 30) and the wall (0.7 m) with the block's riser between:
+    # one pixel wide, the jump goes through it; ten pixels wide (a steep but followed surface), none
+    z = np.full((H, W), 0.7)
+    z[:, :30] = 0.6
+    ids = np.where(np.arange(W)[None, :] < 31, 0, 1) * np.ones((H, 1), int)
+    one = z.copy()
+    one[:, 30] = 0.65
+    b = truth_boundaries(one, ids)
+    assert b[:, 29:31].all() and b.sum() == 2 * H
+    wide = z.copy()
+    ids_wide = np.where(np.arange(W)[None, :] < 40, 0, 1) * np.ones((H, 1), int)
+    wide[:, 30:40] = 1.0 / np.linspace(1 / 0.6, 1 / 0.7, 12)[1:-1]      # 1/Z linear: a plane, seen obliquely
+    assert not truth_boundaries(wide, ids_wide).any()

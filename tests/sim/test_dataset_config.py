@@ -242,7 +242,8 @@ def test_discontinuity_samples_are_steps_and_objects_before_a_plane_from_a_strea
     base = load_config(seed=31)
     off = config_from_dict({"seed": 31, "discontinuity": {"probability": 0.0, "kinds": ["step"]}})
     assert [randomize_sample(off, k) for k in range(8)] == [randomize_sample(base, k) for k in range(8)]
-    cfg = config_from_dict({"seed": 31, "camera": {"window_px": [512, 512]}, "discontinuity": {"probability": 1.0}})
+    cfg = config_from_dict({"seed": 31, "camera": {"window_px": [512, 512], "window_offset_px": 128},
+                            "discontinuity": {"probability": 1.0}})
     f_px = _camera(cfg.camera.preset).focal_px
     kinds = set()
     for k in range(24):
@@ -257,13 +258,17 @@ def test_discontinuity_samples_are_steps_and_objects_before_a_plane_from_a_strea
             h = front["size"][2]
             assert 0.005 <= h <= 0.1 and front["position"][2] + h / 2 == pytest.approx(zp, abs=1e-12)
             assert zp - h >= 0.5 - 1e-12
-            # the block's edge (its +x face, turned about z) passes within a quarter field of the window centre
+            # the block's edge (its +x face, turned about z) holds the optical axis: the riser is seen edge-on
             a = np.radians(front["rotation_deg"][2])
             n = np.array([np.cos(a), np.sin(a)])
             edge = np.asarray(front["position"][:2]) + front["size"][0] / 2 * n
+            assert np.dot(edge, n) == pytest.approx(0.0, abs=1e-12)
             fov = scene["camera"]["roi"][2] * zp / f_px
-            centre = np.asarray(plane["position"][:2])
-            assert abs(np.dot(edge - centre, n)) <= 0.25 * fov + 1e-12
+            assert front["size"][0] == pytest.approx(2 * fov)       # and reaches past the window's far side
+            towards = np.asarray(plane["position"][:2])             # the window's centre, at the plane
+            if np.linalg.norm(towards) > 1e-9:                      # the edge runs toward it, within 30 deg
+                cos = abs(np.dot(towards / np.linalg.norm(towards), [-n[1], n[0]]))
+                assert cos >= np.cos(np.radians(30.0)) - 1e-9
         else:
             kinds.add("before_plane")
             assert front["shape"] in ("sphere", "box", "cylinder", "disk")
