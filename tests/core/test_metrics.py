@@ -445,3 +445,19 @@ def test_boundaries_count_only_where_an_object_is_scored_and_need_labels():
     assert one["boundaries"]["f_score"] == 1.0                    # the wall scored: the block's contour counts
     none = score_arrays(Recon(z=t.z), t)["boundaries"]
     assert all(np.isnan(v) for v in none.values())                # no label map: nothing to score
+
+
+def test_em3d_score_reads_the_segment_channel_and_reports_the_boundaries(tmp_path):
+    t = _block_before_wall_truth()
+    sim, rec = tmp_path / "sim", tmp_path / "rec"
+    write_exr(sim / "truth.exr", {"Z": np.nan_to_num(t.z, nan=np.inf), "N.X": t.normals[..., 0],
+                                  "N.Y": t.normals[..., 1], "N.Z": t.normals[..., 2], "ior": np.zeros(t.z.shape),
+                                  "material": t.object_id.astype(float), "mask": t.mask.astype(float)})
+    write_json(sim / "meta.json", {"objects": t.objects})
+    labels = np.where(t.object_id >= 0, t.object_id + 1, 0)[::2, ::2]     # 2 x 2 bins, 0 = none
+    write_exr(rec / "depth.exr", {"Z": np.full(labels.shape, 0.65), "segment": labels.astype(np.float32)})
+    res = CliRunner().invoke(main, ["score", str(rec), "--truth", str(sim)])
+    assert res.exit_code == 0, res.output
+    assert "depth discontinuities: precision 100.0 %  recall 100.0 %  F 100.0 %" in res.output
+    b = json.loads((rec / "metrics.json").read_text())["boundaries"]
+    assert b["f_score"] == 1.0 and b["n_truth_px"] == b["n_detected_px"] == 2 * 18
