@@ -112,7 +112,7 @@ def run_table(run: dict[str, Any]) -> list[str]:
 
 
 def _boundary_prf(flat: dict[str, Any]) -> str:
-    """``P / R / F`` of the depth discontinuities in percent (``-`` for a method without segments)."""
+    """``P / R / F`` of the depth discontinuities in percent (nan for a method without a label map)."""
     return " / ".join(_fmt(flat.get(f"boundaries.{k}"), 100, 0) for k in ("precision", "recall", "f_score"))
 
 
