@@ -66,6 +66,50 @@ def test_scene_files_validate_and_frame_their_objects(path: Path):
     assert cam.sensor.roi[2] * cam.sensor.roi[3] < cam.sensor.width_px * cam.sensor.height_px
 
 
+def test_the_s13_discontinuity_scenes_hold_their_geometry():
+    """The issue-20 scenes place their discontinuity where their descriptions say: each step's block
+    stands flush on its wall with its front face 5 / 20 / 100 mm before it and its edge on the optical
+    axis; the box stands on the table top (its bottom face in the top's plane) behind the front edge; the
+    rod and the cup stand clear of what is behind them."""
+    pytest.importorskip("mitsuba")
+    import trimesh
+
+    from em3d_sim.mitsuba_scene import object_rotation
+    from em3d_sim.scene import load_scene
+
+    def objects(stem):
+        return {o.name: o for o in load_scene(SCENES_DIR / f"{stem}.toml").objects}
+
+    for h_mm in (5, 20, 100):
+        o = objects(f"s13_step_{h_mm}mm")
+        block, wall = o["block"], o["wall"]
+        assert block.position[2] + block.size[2] / 2 == pytest.approx(wall.position[2], abs=1e-12)
+        assert wall.position[2] - (block.position[2] - block.size[2] / 2) == pytest.approx(h_mm * 1e-3, abs=1e-12)
+        assert block.position[0] + block.size[0] / 2 == pytest.approx(0.0, abs=1e-12)
+        assert block.score and wall.score
+    o = objects("s13_box_on_table")
+    table, box = o["table"], o["box"]
+    r = object_rotation(table.rotation_deg)[:3, :3]
+    assert np.allclose(r, object_rotation(box.rotation_deg)[:3, :3])
+    up = r @ np.array([0.0, -1.0, 0.0])                          # the table top's normal, camera frame
+    assert up[2] < 0 and up[1] < 0                               # toward the camera, and up: seen from above
+    top = np.asarray(table.position) + r @ np.array([0.0, -table.size[1] / 2, 0.0])
+    bottom = np.asarray(box.position) + r @ np.array([0.0, box.size[1] / 2, 0.0])
+    assert np.dot(bottom - top, up) == pytest.approx(0.0, abs=1e-6)     # the box stands on the top
+    edge = np.asarray(table.position) + r @ np.array([0.0, -table.size[1] / 2, -table.size[2] / 2])
+    assert np.allclose(edge, [0.0, -0.002, 0.6], atol=1e-5)              # the front edge through the window
+    front = np.asarray(box.position) + r @ np.array([0.0, box.size[1] / 2, -box.size[2] / 2])
+    assert np.dot(front - edge, r @ np.array([0.0, 0.0, 1.0])) == pytest.approx(0.003, abs=1e-5)
+    assert o["wall"].position[2] > edge[2] + 0.25
+    o = objects("s13_thin_rod")
+    assert o["rod"].radius == 0.001 and o["plane"].position[2] - o["rod"].position[2] == pytest.approx(0.05)
+    o = objects("s13_cup_before_wall")
+    cup = o["cup"]
+    v = trimesh.load(cup.path, force="mesh").vertices
+    v = (v - (v.min(0) + v.max(0)) / 2) @ object_rotation(cup.rotation_deg)[:3, :3].T + np.asarray(cup.position)
+    assert v[:, 2].max() < o["wall"].position[2] - 0.04          # the whole cup at least 4 cm before the wall
+
+
 def test_apply_changes_walks_tables_and_arrays():
     data = tomllib.loads((SCENES_DIR / "fig3a_cardboard_corner.toml").read_text())
     out = apply_changes(data, {"objects.0.position.2": 0.8, "objects.0.material.ior": 1.6, "render.spp": 2,
@@ -104,7 +148,7 @@ def test_generated_runs_are_the_randomizer_s_scenes_fixed_by_their_seed():
     from em3d_core.io import read_toml
 
     suites = {name: load_suite(name) for name in GENERALIZATION}
-    assert [len(suites[n].runs) for n in GENERALIZATION] == [40, 40, 6]
+    assert [len(suites[n].runs) for n in GENERALIZATION] == [50, 50, 6]     # 40 + 10 discontinuities
     again = load_suite("generalization")
     assert [r.scene_json for r in again.runs] == [r.scene_json for r in suites["generalization"].runs]
     data = read_toml(CONFIG_DIR / "generalization.toml")
@@ -125,6 +169,26 @@ def test_generated_runs_are_the_randomizer_s_scenes_fixed_by_their_seed():
         assert mine == theirs
     scenes = [{r.scene_json for r in suites[n].runs} for n in GENERALIZATION]
     assert not (scenes[0] & scenes[1]) and not (scenes[0] & scenes[2]) and not (scenes[1] & scenes[2])
+    # the discontinuity family: the same configuration at its own seed with every sample a discontinuity
+    disc = config_from_dict({**data, "seed": 1101, "discontinuity": {"probability": 1.0}})
+    for k in (0, 9):
+        run = suites["generalization"].runs[40 + k]
+        assert run.name == f"disc1101-{k:03d}"
+        mine, theirs = json.loads(run.scene_json), randomize_sample(disc, k)["scene"]
+        assert mine["objects"][-1]["name"] == "plane" and mine["objects"] == _with_sources(theirs, disc, k)
+
+
+def _with_sources(objects_scene, cfg, k):
+    """The objects of a randomized scene with each image texture named by its source file."""
+    from em3d_sim.dataset.randomize import randomize_sample
+
+    textures = randomize_sample(cfg, k)["textures"]
+    out = json.loads(json.dumps(objects_scene["objects"]))
+    for o in out:
+        tex = o["material"].get("texture") if isinstance(o["material"], dict) else None
+        if tex and tex["kind"] == "image":
+            tex["path"] = textures[tex["path"]]
+    return out
 
 
 def test_generalization_suite_spans_the_issue_s_ranges():
@@ -155,7 +219,10 @@ def test_generalization_suite_spans_the_issue_s_ranges():
                 models.add(o.material.model)
                 assert 0.5 <= o.position[2] <= 1.8
                 u, v, _ = K @ np.asarray(o.position) / o.position[2]     # the centre is in the window
-                assert 0 <= u < w and 0 <= v < h
+                assert 0 <= u < w and 0 <= v < h or o.name == "step"    # (a step's edge is, its centre not)
+                if o.name == "step":                                    # its edge holds the optical axis
+                    cu, cv, _ = K @ np.array([0.0, 0.0, 1.0])
+                    assert 0 <= cu <= w and 0 <= cv <= h
                 if o.shape == "plane":
                     assert max(abs(a) for a in od["rotation_deg"][:2]) <= 60.0
                 tex = od["material"].get("texture") if isinstance(od["material"], dict) else None
