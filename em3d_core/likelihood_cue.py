@@ -6,8 +6,9 @@ A window is valid (has a depth) when its null test passes (``llr > CueSettings.l
 DH pair is there), its depth lies within 3 sigma of the calibrated range (``[calibration]``
 depths), away from the stack's margin depths beyond it (where the estimates of windows that hold
 little collect), and the window fits the model's premise, a texture over the whole window: at
-least :data:`MIN_LIT_SHARE` of it lit (above the polarimetry's ``dark_fraction`` of the frame's
-99.9th percentile). (The cepstrum's texture-SNR floor is not applied: on 1 px texture through the
+least :data:`MIN_LIT_SHARE` of it lit (:data:`LIT_NOISE_SIGMAS` times the read noise of the sliding
+2 x 2 sum: light, not noise; a threshold relative to the frame's brightest pixels would call a dim
+diffuse plane beside a specular highlight dark). (The cepstrum's texture-SNR floor is not applied: on 1 px texture through the
 DH the two-column differences it measures fall below it on windows the fit reads honestly,
 ``benchmark.cue_efficiency``: coverage 0.86 to 0 at 1.4 m, contrast 0.3.) A frame without any valid
 window has no DH signal: :func:`require_dh_signal` says so.
@@ -25,7 +26,8 @@ from em3d_core.errors import InputError
 from em3d_core.psf_stack import PSFStack, check_stack
 from em3d_core.runtime import map_parallel
 
-__all__ = ["likelihood_depth", "lit_share", "require_dh_signal", "MIN_LIT_SHARE", "NO_DH_SIGNAL", "OUT_OF_RANGE"]
+__all__ = ["likelihood_depth", "lit_share", "require_dh_signal", "LIT_NOISE_SIGMAS", "MIN_LIT_SHARE", "NO_DH_SIGNAL",
+           "OUT_OF_RANGE"]
 
 _CHUNK = 128  # windows per batch (bounds memory: 128 x 6 x 1.3k float32 per Fisher stack)
 
@@ -45,6 +47,9 @@ GROUP_ABOVE = 0.25
 #: passed the null test with wrong depths, 52 and 7 of the 59 valid windows of generalization run
 #: gen1001-008 (a small textureless plane on nothing), z-scores 5-300
 MIN_LIT_SHARE = 0.95
+#: a pixel of the sliding 2 x 2 sum is lit above this many standard deviations of its read noise
+#: (gen1001-008's empty background: a median of 2 counts, the noise 2.3; S13's dim screw plane: 170)
+LIT_NOISE_SIGMAS = 10.0
 
 NO_DH_SIGNAL = ("no double-helix signal in this frame (every depth-cue window fails the null test): "
                 "is the camera file's PSF stack right, and does the frame come through the DH lens?")
@@ -114,7 +119,7 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
     inside = (pos > 0.5) & (pos < spectra.n_depths - 1.5) & (raw + reach >= lo) & (raw - reach <= hi)
     snr = texture_snr_grid(img, sv, su, win, gain_e_per_count=gain, read_noise_e=sensor.read_noise_e) if n \
         else np.zeros((gv, gu))
-    lit = lit_share(img, sv, su, win, camera.reconstruction.polarimetry.dark_fraction) if n else np.zeros((gv, gu))
+    lit = lit_share(img, sv, su, win, LIT_NOISE_SIGMAS * 2.0 * sensor.read_noise_e / gain) if n else np.zeros((gv, gu))
     ok = inside & (llr > cfg.llr_threshold) & np.isfinite(sigma) & (sigma > 0) & (lit >= MIN_LIT_SHARE)
     conf = np.clip(np.where(llr > 0, llr / (llr + cfg.llr_threshold), 0.0), 0.0, 1.0)
     centre = (win - 1) / 2 + offset_px
@@ -126,14 +131,11 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
                     sigma_m=np.where(inside, sigma, np.nan), llr=llr)
 
 
-def lit_share(img: np.ndarray, starts_v: np.ndarray, starts_u: np.ndarray, win: int, dark_fraction: float
-              ) -> np.ndarray:
-    """(gv, gu) share of each ``win`` x ``win`` window's pixels above ``dark_fraction`` of the frame's
-    99.9th percentile (the polarimetry's signal rule, on the cue's intensity), from an integral image."""
-    x = np.asarray(img)
-    level = float(np.percentile(x[::4, ::4], 99.9))
-    lit = (x > dark_fraction * level).astype(np.int64)
-    c = np.zeros((x.shape[0] + 1, x.shape[1] + 1), np.int64)
+def lit_share(img: np.ndarray, starts_v: np.ndarray, starts_u: np.ndarray, win: int, level: float) -> np.ndarray:
+    """(gv, gu) share of each ``win`` x ``win`` window's pixels above ``level`` (counts), from an
+    integral image."""
+    lit = (np.asarray(img) > level).astype(np.int64)
+    c = np.zeros((lit.shape[0] + 1, lit.shape[1] + 1), np.int64)
     np.cumsum(np.cumsum(lit, axis=0), axis=1, out=c[1:, 1:])
     v0, u0 = np.asarray(starts_v)[:, None], np.asarray(starts_u)[None, :]
     total = c[v0 + win, u0 + win] - c[v0, u0 + win] - c[v0 + win, u0] + c[v0, u0]

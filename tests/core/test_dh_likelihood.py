@@ -20,7 +20,7 @@ from em3d_core.depth_cue import s0_sliding_sum
 from em3d_core.dh_likelihood import fit_windows
 from em3d_core.dh_spectra import window_spectra
 from em3d_core.errors import InputError
-from em3d_core.likelihood_cue import MIN_LIT_SHARE, NO_DH_SIGNAL, likelihood_depth, lit_share, require_dh_signal
+from em3d_core.likelihood_cue import LIT_NOISE_SIGMAS, MIN_LIT_SHARE, NO_DH_SIGNAL, likelihood_depth, lit_share, require_dh_signal
 from em3d_core.psf_stack import PSFStack
 
 WIN = 48
@@ -118,12 +118,12 @@ def test_null_frames_are_voids(stack, camera):
 
 
 def test_lit_share_counts_the_pixels_above_the_dark_level():
-    """The share of each window's pixels above dark_fraction of the 99.9th percentile equals a direct
-    count: a frame lit only in its left 40 columns, windows of 20 px every 10."""
+    """The share of each window's pixels above the level equals a direct count: a frame lit only in its
+    left 40 columns, windows of 20 px every 10."""
     img = np.zeros((60, 80))
     img[:, :40] = 100.0
     starts_v, starts_u = np.array([0, 10, 20]), np.array([0, 10, 20, 30, 40, 50])
-    got = lit_share(img, starts_v, starts_u, 20, 0.02)
+    got = lit_share(img, starts_v, starts_u, 20, 2.0)
     want = np.array([[np.mean(img[v:v + 20, u:u + 20] > 2.0) for u in starts_u] for v in starts_v])
     np.testing.assert_allclose(got, want)
     np.testing.assert_allclose(got[0], [1, 1, 1, 0.5, 0, 0])
@@ -141,8 +141,8 @@ def test_windows_over_an_unlit_background_are_voids(stack, camera):
     intensity = s0_sliding_sum(raw)
     cue = likelihood_depth(intensity, camera, stack)
     starts = np.rint(cue.centres_u - (WIN - 1) / 2 - 0.5).astype(int)
-    lit = lit_share(intensity, np.rint(cue.centres_v - (WIN - 1) / 2 - 0.5).astype(int), starts, WIN,
-                    camera.reconstruction.polarimetry.dark_fraction)
+    level = LIT_NOISE_SIGMAS * 2.0 * camera.sensor.read_noise_e / g
+    lit = lit_share(intensity, np.rint(cue.centres_v - (WIN - 1) / 2 - 0.5).astype(int), starts, WIN, level)
     assert (lit < MIN_LIT_SHARE).any() and (lit >= MIN_LIT_SHARE).any()
     assert not cue.valid[lit < MIN_LIT_SHARE].any()
     assert cue.valid[lit >= MIN_LIT_SHARE].mean() > 0.6
