@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["fill_voids", "masked_gaussian", "complete_depth", "local_precision", "reject_outliers", "reject_far_from_median",
+__all__ = ["fill_voids", "masked_gaussian", "complete_depth", "reject_outliers", "reject_far_from_median",
            "median_inplace"]
 
 
@@ -189,16 +189,3 @@ def complete_depth(values: np.ndarray, region: np.ndarray, *, sigma: float = 1.0
         mean_w = float(np.mean(weights[measured])) if measured.any() else 1.0
         weights = np.where(measured, weights, mean_w)
     return masked_gaussian(filled, region, sigma, weights)
-
-
-def local_precision(values: np.ndarray, region: np.ndarray, weights: np.ndarray, *, sigma: float = 1.0) -> np.ndarray:
-    """How much measurement each cell of :func:`complete_depth`'s result rests on: the Gaussian
-    (``sigma`` cells) mean of ``weights`` (1 / variance, m^-2) over the measured cells (finite
-    ``values`` inside ``region``), the filled voids counting 0; NaN outside ``region``.
-
-    Where the windows about a cell are many and precise it is high, beside a void or past the last
-    window of a segment it falls off (units of ``weights``)."""
-    measured = region & np.isfinite(values) & np.isfinite(weights)
-    w = np.where(measured, weights, 0.0)
-    out = ndimage.gaussian_filter(w, sigma, mode="nearest") if sigma > 0 else w
-    return np.where(region, out, np.nan)

@@ -13,7 +13,7 @@ import numpy as np
 from scipy import ndimage
 
 from em3d_core.camera import Reconstruction
-from em3d_core.completion import complete_depth, local_precision, reject_far_from_median, reject_outliers
+from em3d_core.completion import complete_depth, reject_far_from_median, reject_outliers
 from em3d_core.depth_cue import DepthCue
 from em3d_core.reconstruct.grid import fill_box, inside_cells
 from em3d_core.reconstruct.segmentation import Segmentation
@@ -26,13 +26,10 @@ __all__ = ["Completion", "complete_segments"]
 class Completion:
     """Stage 4's result: ``depth`` (h, w) metres on the working grid (NaN where none) and, per segment
     label, the number of cue windows it was completed from (0: a constant depth from the most confident
-    sub-threshold windows, or none); ``precision`` (h, w): for a cue with per-window sigmas, the local
-    mean of the windows' 1 / sigma^2 (m^-2, :func:`em3d_core.completion.local_precision`) that the
-    completed depth rests on (NaN where none), else None."""
+    sub-threshold windows, or none)."""
 
     depth: np.ndarray
     windows: dict[int, int]
-    precision: np.ndarray | None = None
 
 
 def complete_segments(seg: Segmentation, cue: DepthCue, rv: np.ndarray, ru: np.ndarray, b: int,
@@ -42,18 +39,15 @@ def complete_segments(seg: Segmentation, cue: DepthCue, rv: np.ndarray, ru: np.n
     on parallel threads, each writing only its own pixels of the stage's output."""
     labels = seg.labels
     completed = np.full(labels.shape, np.nan)
-    precision = np.full(labels.shape, np.nan) if improved and cue.sigma_m is not None else None
-    counts = map_parallel(lambda k: _complete_one(k, completed, precision, labels, seg.regions[k - 1], cue, rv, ru,
-                                                  b, cfg, improved=improved),
+    counts = map_parallel(lambda k: _complete_one(k, completed, labels, seg.regions[k - 1], cue, rv, ru, b, cfg,
+                                                  improved=improved),
                           list(range(1, seg.count + 1)))
-    return Completion(completed, dict(zip(range(1, seg.count + 1), counts)), precision)
+    return Completion(completed, dict(zip(range(1, seg.count + 1), counts)))
 
 
-def _complete_one(k: int, completed: np.ndarray, precision: np.ndarray | None, labels: np.ndarray,
-                  region_cells: np.ndarray, cue: DepthCue, rv: np.ndarray, ru: np.ndarray, b: int,
-                  cfg: Reconstruction, *, improved: bool) -> int:
-    """Segment k's completed depth into its pixels of ``completed`` (and, with sigmas, the precision it
-    rests on into ``precision``); its number of cue windows."""
+def _complete_one(k: int, completed: np.ndarray, labels: np.ndarray, region_cells: np.ndarray, cue: DepthCue,
+                  rv: np.ndarray, ru: np.ndarray, b: int, cfg: Reconstruction, *, improved: bool) -> int:
+    """Segment k's completed depth into its pixels of ``completed``; its number of cue windows."""
     seg = labels == k
     vals = cue.depth_m.copy()
     if improved:
@@ -84,7 +78,4 @@ def _complete_one(k: int, completed: np.ndarray, precision: np.ndarray | None, l
     ok = np.isfinite(filled)
     _, (iy, ix) = ndimage.distance_transform_edt(~ok, return_indices=True)
     fill_box(completed, seg, filled[iy, ix], rv, ru)
-    if precision is not None and weights is not None:
-        prec = local_precision(vals, region_cells, weights, sigma=cfg.completion.completion_sigma_px)
-        fill_box(precision, seg, np.nan_to_num(prec, nan=0.0)[iy, ix], rv, ru)
     return n

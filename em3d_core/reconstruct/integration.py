@@ -20,41 +20,11 @@ from em3d_core.reconstruct.cue import prior_windows
 from em3d_core.reconstruct.grid import fill_box
 from em3d_core.runtime import map_parallel
 
-__all__ = ["INTEGRATION_MAX_CELLS", "PRIOR_FLOOR", "grazing_weights", "integrate_improved", "integrate_paper",
-           "prior_weight_map", "relevel"]
+__all__ = ["INTEGRATION_MAX_CELLS", "grazing_weights", "integrate_improved", "integrate_paper", "relevel"]
 
 
 #: the improved integration's solve grid holds at most ~this many cells (all segments)
 INTEGRATION_MAX_CELLS = 40000.0
-
-
-#: least share of a segment's mean prior weight any of its pixels keeps (:func:`prior_weight_map`)
-PRIOR_FLOOR = 0.1
-
-
-def prior_weight_map(prior_weight: float, labels: np.ndarray, precision: np.ndarray | None) -> np.ndarray:
-    """The depth prior's weight per working-grid pixel: ``prior_weight`` everywhere, or, with the
-    completion's ``precision`` (the local 1 / sigma^2 of the cue windows, :class:`~.completion.Completion`),
-    ``prior_weight`` times each pixel's precision over its segment's mean precision.
-
-    A segment's mean weight stays ``prior_weight`` (the balance of level and shape is the setting's),
-    but its level follows the pixels that many precise windows measured, not those beside a void or
-    beyond the last window; no pixel falls below :data:`PRIOR_FLOOR` of the mean. Segments without a
-    precision (completed from no window) keep the constant weight."""
-    lam = np.full(labels.shape, float(prior_weight))
-    if precision is None:
-        return lam
-    seg = labels > 0
-    good = seg & np.isfinite(precision)
-    if not good.any():
-        return lam
-    idx = labels[good]
-    n = int(labels.max()) + 1
-    mean = np.bincount(idx, weights=precision[good], minlength=n) / np.maximum(np.bincount(idx, minlength=n), 1)
-    m = mean[labels[good]]
-    rel = np.where(m > 0, precision[good] / np.where(m > 0, m, 1.0), 1.0)
-    lam[good] = prior_weight * np.maximum(rel, PRIOR_FLOOR)
-    return lam
 
 
 def grazing_weights(cos_theta: np.ndarray) -> np.ndarray:

@@ -48,7 +48,7 @@ from em3d_core.reconstruct.completion import complete_segments
 from em3d_core.reconstruct.cue import cue_branch, rescue_sparse_segments
 from em3d_core.reconstruct.grid import cell_coords, cell_fractions, nearest_cells
 from em3d_core.reconstruct.inputs import check_frame
-from em3d_core.reconstruct.integration import integrate_improved, integrate_paper, prior_weight_map, relevel
+from em3d_core.reconstruct.integration import integrate_improved, integrate_paper, relevel
 from em3d_core.reconstruct.material import segment_results
 from em3d_core.reconstruct.polarimetry import PolarBranch, polarization_branch
 from em3d_core.reconstruct.result import STAGES, ReconstructionResult
@@ -176,7 +176,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     depth = np.full(shape, np.nan)
     solvable = np.isfinite(index.theta) & np.isfinite(index.phi) & np.isfinite(completion.depth)
     if improved and solvable.any():
-        lam = prior_weight_map(cfg.integration.prior_weight, seg.labels, completion.precision)
+        lam = np.broadcast_to(float(cfg.integration.prior_weight), shape)      # (read at the solve grid's cells only)
         depth = integrate_improved(index.normals, completion.depth, seg.labels, solvable, camera, b, cfg, lam)
         if cue_level is not None:
             depth = relevel(depth, seg.labels, cue_level, b, cfg)

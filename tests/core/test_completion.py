@@ -126,23 +126,3 @@ def test_weighted_smoothing_is_the_weighted_mean():
     v3[2, 2] = np.nan
     np.testing.assert_allclose(complete_depth(v3, region, sigma=1.0, weights=np.full((9, 9), 3.0)),
                                complete_depth(v3, region, sigma=1.0))
-
-
-def test_local_precision_is_the_weights_mean_over_measured_cells():
-    """On a fully measured region of equal weights the precision is that weight everywhere; a void's
-    cell rests on its neighbours only (below the weight, above 0), a region far from every window has
-    nothing; outside the region it is NaN."""
-    from em3d_core.completion import local_precision
-
-    region = np.ones((9, 20), bool)
-    region[:, 18:] = False
-    v = np.ones((9, 20))
-    w = np.full((9, 20), 4.0)
-    np.testing.assert_allclose(local_precision(v, region, w, sigma=1.0)[:, :12], 4.0, rtol=1e-6)
-    v[4, 4] = np.nan
-    p = local_precision(v, region, w, sigma=1.0)
-    assert 0.0 < p[4, 4] < 4.0 and p[4, 3] < 4.0
-    v2 = np.full((9, 20), np.nan)
-    v2[:, :3] = 1.0                     # windows only at the left end
-    p2 = local_precision(v2, region, w, sigma=1.0)
-    assert p2[4, 1] > 3.0 and p2[4, 15] < 1e-6 and np.all(np.isnan(p2[:, 18:]))

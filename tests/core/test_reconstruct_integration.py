@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from em3d_core.reconstruct.grid import grid_rays
-from em3d_core.reconstruct.integration import (PRIOR_FLOOR, grazing_weights, integrate_improved, integrate_paper,
-                                              prior_weight_map, relevel)
+from em3d_core.reconstruct.integration import grazing_weights, integrate_improved, integrate_paper, relevel
 from recon_synth import cue_windows, plane_depth, synthetic_camera, synthetic_cue, tilted_plane_normal
 
 FRAME = (256, 256)
@@ -106,46 +105,6 @@ def test_the_normals_not_the_completed_depth_give_the_shape(cam):
     for k in (1, 2):
         shape_err, level_err = _shape_and_level(out, truth, labels == k)
         assert shape_err < 0.06 and level_err < 1e-4, (k, shape_err, level_err)
-
-
-def test_prior_weight_map_keeps_each_segments_mean_and_follows_its_precision():
-    """Constant without a precision; with one, each segment's mean weight over its precise pixels is the
-    setting's, the weight is proportional to the precision, never below the floor, and a segment
-    completed from no window (NaN precision) keeps the constant."""
-    labels = np.zeros((6, 8), np.int32)
-    labels[:, :4], labels[:, 4:7] = 1, 2
-    np.testing.assert_array_equal(prior_weight_map(1e-4, labels, None), 1e-4)
-    prec = np.full(labels.shape, np.nan)
-    prec[:, :2], prec[:, 2:4] = 9.0, 1.0
-    lam = prior_weight_map(1e-4, labels, prec)
-    np.testing.assert_allclose(lam[:, :2], 1e-4 * 9 / 5)
-    np.testing.assert_allclose(lam[:, 2:4], 1e-4 * 1 / 5)
-    np.testing.assert_allclose(lam[labels == 1].mean(), 1e-4)
-    np.testing.assert_array_equal(lam[labels == 2], 1e-4)
-    prec[:, 2:4] = 0.0
-    assert prior_weight_map(1e-4, labels, prec)[0, 3] == pytest.approx(PRIOR_FLOOR * 1e-4)
-
-
-def test_the_level_follows_the_precisely_measured_part_of_a_segment(cam):
-    """The completed depth 4 % too far on the plane's right half, where no window measured (precision 0):
-    with a constant prior the level is ~2 % off, with the precision map it follows the measured half
-    (off by the floor's share only)."""
-    b = 2
-    labels, truth, normals = _scene(cam, b)
-    labels = np.where(labels == 1, 1, 0).astype(np.int32)
-    seg = labels == 1
-    cols = np.nonzero(seg.any(axis=0))[0]
-    right = seg & (np.arange(labels.shape[1]) >= cols.mean())
-    completed = np.where(right, 1.04 * truth, truth)
-    prec = np.where(seg, np.where(right, 0.0, 1.0), np.nan)
-    cfg = cam.reconstruction
-    level = []
-    for lam in (prior_weight_map(cfg.integration.prior_weight, labels, None),
-                prior_weight_map(cfg.integration.prior_weight, labels, prec)):
-        out = integrate_improved(normals, completed, labels, seg, cam, b, cfg, lam)
-        level.append(float(np.mean(out[seg]) / np.mean(truth[seg])) - 1.0)
-    assert 0.015 < level[0] < 0.025, level
-    assert 0.0 < level[1] < 0.006, level
 
 
 def test_relevel_sets_the_median_cue_to_surface_log_ratio_to_zero(cam):
