@@ -20,7 +20,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["segment", "segments_from_mask", "upsample_nearest", "depth_clusters", "watershed_segments"]
+__all__ = ["segment", "segments_from_mask", "upsample_nearest", "depth_clusters", "depth_levels",
+           "watershed_segments"]
 
 
 def upsample_nearest(small: np.ndarray, factor: int, shape: tuple[int, int]) -> np.ndarray:
@@ -111,6 +112,42 @@ def depth_clusters(depth: np.ndarray, *, rel: float = 0.06) -> np.ndarray:
     _, comp = connected_components(graph, directed=False)
     lab = np.where(ok.ravel(), comp + 1, 0).reshape(gv, gu)
     return relabel_by_size(lab, 1)
+
+
+def depth_levels(depth: np.ndarray, sigma: np.ndarray, *, k_sigma: float = 5.0, min_cells: int = 2) -> np.ndarray:
+    """Depth levels of a coarse depth map with per-cell uncertainties: the valid cells' log depths,
+    sorted, are cut wherever two consecutive ones differ by more than ``k_sigma`` times their combined
+    relative sigma (a gap no noise explains); each run between cuts is a level.
+
+    A continuous surface, however slanted or curved, fills its range of depths with cells and is never
+    cut; two surfaces whose depths differ far beyond their cells' noise are, wherever they lie in the
+    image. Levels of fewer than ``min_cells`` cells (a stray reading in a gap) are none.
+
+    Parameters
+    ----------
+    depth, sigma : (gv, gu) metres (NaN = void).
+
+    Returns
+    -------
+    (gv, gu) int32, 0 = void or in no level, 1..L levels from the nearest.
+    """
+    z = np.asarray(depth, dtype=np.float64)
+    sg = np.asarray(sigma, dtype=np.float64)
+    ok = np.isfinite(z) & (z > 0) & np.isfinite(sg) & (sg > 0)
+    out = np.zeros(z.shape, np.int32)
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return out
+    lz, rel = np.log(z.flat[idx]), sg.flat[idx] / z.flat[idx]
+    order = np.argsort(lz, kind="stable")
+    lz, rel = lz[order], rel[order]
+    cut = np.diff(lz) > k_sigma * np.hypot(rel[:-1], rel[1:])
+    run = np.concatenate([[0], np.cumsum(cut)])
+    keep = np.bincount(run)[run] >= min_cells
+    level = np.zeros(run.size, np.int32)
+    level[keep] = np.unique(run[keep], return_inverse=True)[1] + 1
+    out.flat[idx[order]] = level
+    return out
 
 
 def watershed_segments(markers: np.ndarray, edges: np.ndarray, signal: np.ndarray, *,

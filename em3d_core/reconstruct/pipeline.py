@@ -14,7 +14,8 @@ package with one entry that takes arrays and small dataclasses and returns a dat
 6. ``surface_index``  :func:`~.surface_index.paper_surface_index` (Eq. S22) or
    :func:`~.surface_index.improved_surface_index` (the relief test) -- n_s per segment and the normals.
 7. ``integration``    :func:`~.integration.integrate_paper` (Frankot-Chellappa + Eq. S23) or
-   :func:`~.integration.integrate_improved` (+ :func:`~.integration.relevel`).
+   :func:`~.integration.integrate_improved` (+ :func:`~.integration.relevel`; with the likelihood cue
+   no depth in :func:`~.segmentation.depth_edge_band`).
 8. ``material``       :func:`~.material.segment_results`.
 
 One pipeline with a per-stage strategy, not two pipelines: both methods run the same eight stages of
@@ -52,7 +53,7 @@ from em3d_core.reconstruct.integration import integrate_improved, integrate_pape
 from em3d_core.reconstruct.material import segment_results
 from em3d_core.reconstruct.polarimetry import PolarBranch, polarization_branch
 from em3d_core.reconstruct.result import STAGES, ReconstructionResult
-from em3d_core.reconstruct.segmentation import segment_frame
+from em3d_core.reconstruct.segmentation import depth_edge_band, segment_frame
 from em3d_core.reconstruct.surface_index import improved_surface_index, paper_surface_index
 from em3d_core.runtime import SharedWork, map_parallel
 
@@ -182,6 +183,9 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             depth = relevel(depth, seg.labels, cue_level, b, cfg)
     elif solvable.any():
         depth = integrate_paper(index.normals, completion.depth, seg.labels, solvable, camera, b)
+    if improved and mask is None and camera.calibration is not None:
+        # the pixels beside a depth discontinuity whose side the DH blur hides get no depth, not a wrong one
+        depth[depth_edge_band(seg, completion.depth, cue, 0.5 * camera.calibration.lobe_separation_px / b)] = np.nan
     clock.lap("integration")
 
     # 8 ------------------------------------------------------ material identification

@@ -4,7 +4,10 @@ the user's mask.
 
 "paper": cut along the DoLP discontinuities when DCD >= 50. "improved": depth levels of the raw cue
 (clusters of continuous depth; where the DoLP says continuous only steps of 3x ``depth_jump_rel``) seed
-a watershed on DoLP/log-S0 edges. Segments without any cue window are merged into their neighbour.
+a watershed on DoLP/log-S0 edges; with the likelihood cue's sigmas the levels are the gaps between its
+windows' depths that no noise explains. Segments without any cue window are merged into their
+neighbour. :func:`depth_edge_band`: the pixels beside a depth discontinuity whose side the DH blur
+hides (left without depth by the pipeline).
 """
 from __future__ import annotations
 
@@ -20,16 +23,34 @@ from em3d_core.depth_cue import DepthCue
 from em3d_core.reconstruct.grid import cell_fractions
 from em3d_core.reconstruct.inputs import resize_mask
 from em3d_core.runtime import map_parallel
-from em3d_core.segmentation import (depth_clusters, relabel_by_size, segment, segments_from_mask, upsample_nearest,
-                                    watershed_segments)
+from em3d_core.segmentation import (depth_clusters, depth_levels, relabel_by_size, segment, segments_from_mask,
+                                    upsample_nearest, watershed_segments)
 
-__all__ = ["WATERSHED_BLOCK_PX", "Segmentation", "depth_markers", "edge_strength", "merge_segments_without_cue",
-           "segment_frame", "watershed_edges"]
+__all__ = ["LEVEL_GAP_SIGMAS", "WATERSHED_BLOCK_PX", "Segmentation", "depth_edge_band", "depth_markers", "edge_strength",
+           "merge_segments_without_cue", "segment_frame", "watershed_edges"]
 
 
 #: working grids of more pixels than this (a full frame) are segmented on 2 x 2 blocks: the watershed
 #: and its edge map (both single-threaded) at a quarter of the cost
 WATERSHED_BLOCK_PX = 300_000
+
+
+#: a cue with per-window sigmas: two depth levels are apart where no window lies within this many
+#: combined sigmas of the gap between them (:func:`em3d_core.segmentation.depth_levels`)
+LEVEL_GAP_SIGMAS = 5.0
+
+
+def _levelled_clusters(cue: DepthCue, jump_rel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Depth clusters of a cue with sigmas, each within one depth level (:data:`LEVEL_GAP_SIGMAS`),
+    and each cluster's level (index 0: none)."""
+    levels = depth_levels(cue.depth_m, cue.sigma_m, k_sigma=LEVEL_GAP_SIGMAS)
+    clusters = np.zeros(levels.shape, np.int32)
+    cluster_level = [0]
+    for lv in range(1, int(levels.max()) + 1):
+        comp = depth_clusters(np.where(levels == lv, cue.depth_m, np.nan), rel=jump_rel)
+        clusters[comp > 0] = comp[comp > 0] + len(cluster_level) - 1
+        cluster_level += [lv] * int(comp.max())
+    return clusters, np.array(cluster_level)
 
 
 def depth_markers(cue: DepthCue, shape: tuple[int, int], b: int, jump_rel: float) -> np.ndarray:
@@ -38,16 +59,29 @@ def depth_markers(cue: DepthCue, shape: tuple[int, int], b: int, jump_rel: float
     Cells whose valid 4-neighbours all belong to their own cluster (interior cells) of clusters with
     at least 2 cells, at a depth level (clusters within ``depth_jump_rel`` of each other) holding at
     least 4 cells and 10 % of the valid cells, each mark a square of half a stride around their centre.
+
+    A cue with per-window sigmas (the likelihood cue) takes its levels from the gaps between its
+    windows' depths instead (:func:`em3d_core.segmentation.depth_levels`: no window within
+    :data:`LEVEL_GAP_SIGMAS` combined sigmas across the gap), and its clusters within each level: a
+    step of 10 cm at 0.6 m is ~16 sigma of its windows, where the relative test (18 % when the DoLP
+    says continuous, as it does on every step between parallel faces) bridges it.
     """
-    clusters = depth_clusters(cue.depth_m, rel=jump_rel)
+    if cue.sigma_m is not None:
+        clusters, cluster_level = _levelled_clusters(cue, jump_rel)
+    else:
+        clusters, cluster_level = depth_clusters(cue.depth_m, rel=jump_rel), None
     counts = np.bincount(clusters.ravel())
     # a cluster seeds a segment only if it is more than a few stray windows (wrong cepstrum peaks
     # next to each other would otherwise cut a continuous surface)
     # (clusters at one depth level -- a wall seen around an object in several pieces -- count together)
     n_cl = counts.size
     med = np.array([np.median(cue.depth_m[clusters == i]) if i and counts[i] else np.nan for i in range(n_cl)])
-    level_size = np.array([counts[1:][np.abs(med[1:] - med[i]) < jump_rel * med[i]].sum()
-                           if i and counts[i] else 0 for i in range(n_cl)])
+    if cluster_level is None:
+        level_size = np.array([counts[1:][np.abs(med[1:] - med[i]) < jump_rel * med[i]].sum()
+                               if i and counts[i] else 0 for i in range(n_cl)])
+    else:
+        per_level = np.bincount(cluster_level, weights=counts, minlength=cluster_level.max() + 1)
+        level_size = np.where(np.arange(n_cl) > 0, per_level[cluster_level], 0)
     big = (counts >= 2) & (level_size >= max(4, int(np.ceil(0.1 * cue.valid.sum()))))
     big[0] = False
     lab = np.where(big[clusters], clusters, 0)
@@ -67,6 +101,11 @@ def depth_markers(cue: DepthCue, shape: tuple[int, int], b: int, jump_rel: float
     # (pieces apart in the image still end up as separate connected regions of that label)
     level = np.zeros(n_cl, np.int32)
     order = [i for i in np.argsort(np.nan_to_num(med, nan=np.inf)) if i and big[i]]
+    if cluster_level is not None:          # the levels of the gaps, renumbered over the seeding clusters
+        seeding = np.unique(cluster_level[order]) if order else np.zeros(0, int)
+        for i in order:
+            level[i] = int(np.searchsorted(seeding, cluster_level[i])) + 1
+        return level[markers]
     current, ref = 0, None
     for i in order:
         if ref is None or med[i] > ref * (1 + jump_rel):
@@ -194,3 +233,42 @@ def segment_frame(signal: np.ndarray, dolp: np.ndarray, s0: np.ndarray, continui
     # each segment's cue cells: windows centred in it
     regions = [cell_fractions(labels == k, cue, b, 0.25) > 0.5 for k in range(1, int(labels.max()) + 1)]
     return Segmentation(labels, regions)
+
+
+
+def depth_edge_band(seg: Segmentation, completed: np.ndarray, cue: DepthCue, half_width_px: float) -> np.ndarray:
+    """Pixels whose side of a depth discontinuity the frame cannot tell: within ``half_width_px`` working
+    pixels of a boundary between two segments whose completed depths there differ by more than
+    :data:`LEVEL_GAP_SIGMAS` combined sigmas of their windows (each segment's median relative sigma
+    over the valid windows centred on it).
+
+    The DH PSF draws every edge twice, half its lobe separation to either side, in S0, DoLP and AoLP
+    alike: the watershed places the boundary within that band (on S13b's step, 0-7 working pixels off
+    along the edge), and a pixel given to the wrong side takes the other side's depth. The band is
+    left without depth rather than given a wrong one. Needs the cue's sigmas; (h, w) bool.
+    """
+    labels = seg.labels
+    band = np.zeros(labels.shape, bool)
+    if cue.sigma_m is None or seg.count < 2 or half_width_px <= 0:
+        return band
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rel = cue.sigma_m / cue.raw_depth_m
+        logz = np.log(completed)
+    sig = np.full(seg.count + 1, np.nan)
+    for k, cells in enumerate(seg.regions, start=1):
+        vals = rel[cells & cue.valid]
+        sig[k] = float(np.median(vals)) if vals.size else np.nan
+    h, w = labels.shape
+    pad_l, pad_z = np.pad(labels, 1, mode="edge"), np.pad(logz, 1, mode="edge")
+    edge = np.zeros(labels.shape, bool)
+    for dv, du in ((0, 1), (1, 0)):
+        lb, zb = pad_l[1 + dv:1 + dv + h, 1 + du:1 + du + w], pad_z[1 + dv:1 + dv + h, 1 + du:1 + du + w]
+        differ = (labels > 0) & (lb > 0) & (labels != lb)
+        with np.errstate(invalid="ignore"):
+            gap = np.abs(logz - zb) > LEVEL_GAP_SIGMAS * np.hypot(sig[labels], sig[lb])
+        jump = differ & gap                  # between pixel p and p + (dv, du): both are on the edge
+        edge |= jump
+        edge[dv:, du:] |= jump[:h - dv, :w - du]
+    if not edge.any():
+        return band
+    return ndimage.binary_dilation(edge, iterations=max(1, int(round(half_width_px)))) & (labels > 0)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from em3d_core.continuity import dolp_continuity
-from em3d_core.reconstruct.segmentation import (depth_markers, merge_segments_without_cue, segment_frame,
-                                                watershed_edges)
+from em3d_core.reconstruct.segmentation import (depth_edge_band, depth_markers, merge_segments_without_cue,
+                                                segment_frame, watershed_edges)
 from recon_synth import cue_windows, synthetic_camera, synthetic_cue
 
 B = 2
@@ -128,6 +128,52 @@ def test_improved_segmentation_follows_the_image_edge_between_two_depths(cam):
     assert len(np.unique(left)) == 1 and len(np.unique(right)) == 1 and left[0, 0] != right[0, 0]
     # the paper method ignores the depth levels: one segment (the DoLP is continuous)
     assert segment_frame(signal, dolp, s0, cont, factor, cue, cam, B, cfg, improved=False).count == 1
+
+
+def test_a_cue_with_sigmas_cuts_a_step_the_relative_test_bridges_where_the_dolp_says_continuous(cam):
+    """A 10 % step (0.7 to 0.77 m) on a frame whose DoLP is continuous: the relative test (3 x 6 % there)
+    bridges it, one segment; with the likelihood cue's sigmas (0.5 % per window: 14 combined sigmas) the
+    depth levels part, two segments split at the image edge; at 3 % sigma (2.4 combined) one segment."""
+    import dataclasses
+
+    signal, dolp, s0, cont, factor = _flat(cam)
+    assert cont.continuous
+    s0 = np.where(np.arange(W) < 100, 1.0, 0.4) * np.ones((H, 1))
+    cv, cu = cue_windows(cam)
+    depth = np.where(cu < 192, Z1, 1.1 * Z1) * np.ones((6, 1))
+    cue = synthetic_cue(cam, depth)
+    cfg = cam.reconstruction
+    edges = watershed_edges(dolp, s0, signal)
+    assert segment_frame(signal, dolp, s0, cont, factor, cue, cam, B, cfg, improved=True, edges=edges).count == 1
+    precise = dataclasses.replace(cue, sigma_m=0.005 * depth, estimator="likelihood")
+    seg = segment_frame(signal, dolp, s0, cont, factor, precise, cam, B, cfg, improved=True, edges=edges)
+    assert seg.count == 2
+    left, right = seg.labels[:, :100], seg.labels[:, 100:]
+    assert len(np.unique(left)) == 1 and len(np.unique(right)) == 1 and left[0, 0] != right[0, 0]
+    noisy = dataclasses.replace(cue, sigma_m=0.03 * depth, estimator="likelihood")
+    assert segment_frame(signal, dolp, s0, cont, factor, noisy, cam, B, cfg, improved=True, edges=edges).count == 1
+
+
+def test_depth_edge_band_lies_about_a_depth_discontinuity_only(cam):
+    """Two segments split at working column 100: completed depths 0.7 / 0.77 m (a step of 14 combined
+    sigmas at 0.5 %) give a band of +-4 px about the boundary, on both sides, and nothing elsewhere;
+    0.7 / 0.701 m (within the noise) or a cue without sigmas give none."""
+    import dataclasses
+
+    from em3d_core.reconstruct.segmentation import Segmentation
+    from em3d_core.reconstruct.grid import cell_fractions
+
+    labels = np.where(np.arange(W) < 100, 1, 2).astype(np.int32)[None, :].repeat(H, 0)
+    cv, cu = cue_windows(cam)
+    depth = np.where(cu < 192, Z1, 1.1 * Z1) * np.ones((6, 1))
+    cue = dataclasses.replace(synthetic_cue(cam, depth), sigma_m=0.005 * depth, estimator="likelihood")
+    seg = Segmentation(labels, [cell_fractions(labels == k, cue, B, 0.25) > 0.5 for k in (1, 2)])
+    completed = np.where(labels == 1, Z1, 1.1 * Z1)
+    band = depth_edge_band(seg, completed, cue, 4.0)
+    cols = np.nonzero(band.any(axis=0))[0]
+    assert band[:, 95:105].all() and cols.min() == 95 and cols.max() == 104
+    assert not depth_edge_band(seg, np.where(labels == 1, Z1, 1.001 * Z1), cue, 4.0).any()
+    assert not depth_edge_band(seg, completed, synthetic_cue(cam, depth), 4.0).any()
 
 
 # ---------------------------------------------------------------------------------- without cue

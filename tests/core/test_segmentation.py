@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from em3d_core.segmentation import (depth_clusters, segment, segments_from_mask, upsample_nearest,
+from em3d_core.segmentation import (depth_clusters, depth_levels, segment, segments_from_mask, upsample_nearest,
                                     watershed_segments)
 
 
@@ -129,6 +129,26 @@ def test_depth_clusters_chain_a_gradual_slope_but_cut_a_step_above_rel():
     lab = depth_clusters(step, rel=0.06)
     assert lab.max() == 2 and _sizes(lab) == [60, 40]
     assert (lab[:, :12] == 1).all() and (lab[:, 12:] == 2).all()
+
+
+def test_depth_levels_cut_gaps_beyond_the_noise_and_never_a_continuous_range():
+    """Two depths 16 % apart at 0.7 % sigma (16 combined sigmas): two levels, nearer first, wherever the
+    cells lie; a 40 % range of depths filled by cells (a slanted plane) at 0.3 % sigma: one level; a
+    stray cell in the gap: in no level; the same step at 5 % sigma (2.3 combined sigmas): one level."""
+    rng = np.random.default_rng(0)
+    z = np.where(rng.random((8, 8)) < 0.5, 0.6, 0.7) * (1 + 0.003 * rng.standard_normal((8, 8)))
+    lv = depth_levels(z, 0.007 * z)
+    assert lv.max() == 2 and np.all(lv[z < 0.65] == 1) and np.all(lv[z > 0.65] == 2)
+    ramp = np.linspace(0.6, 0.84, 64).reshape(8, 8)
+    assert depth_levels(ramp, 0.003 * ramp).max() == 1
+    stray = z.copy()
+    stray[0, 0] = 0.65
+    lv = depth_levels(stray, 0.007 * stray)
+    assert lv[0, 0] == 0 and lv.max() == 2
+    assert depth_levels(z, 0.05 * z).max() == 1
+    voids = z.copy()
+    voids[::2] = np.nan
+    assert np.all(depth_levels(voids, 0.007 * voids)[::2] == 0)
 
 
 def test_depth_clusters_link_only_4_neighbours():
