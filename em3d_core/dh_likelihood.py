@@ -95,9 +95,14 @@ def periodograms(patches: np.ndarray, spectra: WindowSpectra, *, workers: int = 
     """(N, M) float32 ``|FFT(w D x)|^2`` of each patch (N, n, n) at the model's bins (``D`` the
     prewhitening Laplacian; grouped bins: their mean)."""
     x = np.asarray(patches, dtype=np.float32)
-    # prewhitened: the Laplacian's valid part (n - 2 samples; the model's lags see the same kernel)
-    x = (x[:, :-2, 1:-1] + x[:, 2:, 1:-1] + x[:, 1:-1, :-2] + x[:, 1:-1, 2:] - 4 * x[:, 1:-1, 1:-1])
-    x *= spectra.taper.astype(np.float32)
+    # prewhitened: the Laplacian's valid part (n - 2 samples; the model's lags see the same kernel),
+    # summed in place in the order a + b + c + d - 4 e
+    y = np.add(x[:, :-2, 1:-1], x[:, 2:, 1:-1])
+    y += x[:, 1:-1, :-2]
+    y += x[:, 1:-1, 2:]
+    y -= 4 * x[:, 1:-1, 1:-1]
+    y *= spectra.taper.astype(np.float32)
+    x = y
     f = sfft.rfft2(x, workers=workers, overwrite_x=True).reshape(x.shape[0], -1)[:, spectra.bins]
     p = np.square(f.real)
     p += np.square(f.imag)
@@ -154,13 +159,19 @@ def _coarse_rss(logs: np.ndarray, w: np.ndarray, logg: np.ndarray, b: np.ndarray
 
 def _scoring(p: np.ndarray, noise: np.ndarray, b: np.ndarray, c: np.ndarray, g_fn, s: np.ndarray | None,
              iterations: int, max_step: float, s_max: float, c_max: np.ndarray, nb: np.ndarray
-             ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]:
+             ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray | None]:
     """Damped Fisher scoring (Levenberg-Marquardt, per window) of the Whittle likelihood of
     ``lambda = exp(b c) G(s) + noise``: a step is kept only where it lowers the window's NLL.
 
     ``g_fn(s)`` gives (G, dG/ds) (N, M); ``s`` None fits c alone with G = g_fn(None)[0]; ``c_max``
     (p,) upper bounds of c (the projection of each step onto them); ``nb`` (M,) the bins in each entry
-    (a group of n bins counts n times). Returns (s, c, nll (N,), F (N, q, q)) at the best point found."""
+    (a group of n bins counts n times). Returns (s, c, nll (N,), F (N, q, q)) at the best point found;
+    a fit of c alone returns None for F (its callers read c and the NLL; the last evaluation then
+    skips the derivatives).
+
+    The element-wise work runs in place in six (N, M) float32 buffers, each product as the expression
+    ``lambda``, its reciprocal and the score's residual ``P / lambda - 1`` spell it (the same numbers as
+    the expressions written out, without a fresh temporary per operation)."""
     pp = b.shape[1]
     n_win = p.shape[0]
     bb = (b[:, :, None] * b[:, None, :]).reshape(b.shape[0], pp * pp)
@@ -168,34 +179,48 @@ def _scoring(p: np.ndarray, noise: np.ndarray, b: np.ndarray, c: np.ndarray, g_f
     q = theta.shape[1]
     mu = np.full(n_win, 1e-3)
     best = None
+    tex, sig, lam, inv, res, tmp = (np.empty(p.shape, np.float32) for _ in range(6))
     for it in range(iterations + 1):
         s_cur = None if s is None else theta[:, 0]
         c_cur = theta if s is None else theta[:, 1:]
         g, dg = g_fn(s_cur)
-        tex = np.exp(np.clip(c_cur.astype(np.float32) @ b.T, -60, 60))   # (N, M)
-        sig = tex * g
-        lam = sig + noise
-        inv = 1.0 / lam
-        nll = ((np.log(lam) + p * inv) @ nb).astype(np.float64)
+        np.matmul(c_cur.astype(np.float32), b.T, out=tex)
+        np.clip(tex, -60, 60, out=tex)
+        np.exp(tex, out=tex)                                   # (N, M) the texture's spectrum
+        np.multiply(tex, g, out=sig)
+        np.add(sig, noise, out=lam)
+        np.divide(1.0, lam, out=inv)
+        np.multiply(p, inv, out=res)                           # P / lambda
+        np.log(lam, out=lam)
+        lam += res
+        nll = (lam @ nb).astype(np.float64)                    # sum nb (log lambda + P / lambda)
+        nll = np.where(np.isfinite(nll), nll, np.inf)
+        if it == iterations and s is None:                     # the NLL alone: F is not returned
+            if best is None:
+                return None, theta, nll, None
+            better = nll < best[1]
+            best[0][better], best[1][better] = theta[better], nll[better]
+            break
         # d log lambda / d c_i = b_i dc and d log lambda / d s = ds: the Fisher information and the score
         # as matrix products with the basis (no (N, q, M) stack of derivatives)
-        dc = sig * inv
-        e = (p * inv - 1.0) * nb
-        dcw = dc * nb
-        f_cc = ((dcw * dc) @ bb).reshape(n_win, pp, pp)
-        u_c = (e * dc) @ b
+        dc = np.multiply(sig, inv, out=sig)
+        res -= 1.0
+        e = np.multiply(res, nb, out=res)                      # nb (P / lambda - 1)
+        dcw = np.multiply(dc, nb, out=lam)
+        f_cc = (np.multiply(dcw, dc, out=tmp) @ bb).reshape(n_win, pp, pp)
+        u_c = np.multiply(e, dc, out=tmp) @ b
         if s is None:
             f, u = f_cc, u_c
         else:
-            ds = tex * dg * inv
+            ds = np.multiply(tex, dg, out=tex)
+            ds *= inv
             f = np.empty((n_win, q, q), np.float32)
             f[:, 1:, 1:] = f_cc
-            f[:, 0, 1:] = f[:, 1:, 0] = (dcw * ds) @ b
-            f[:, 0, 0] = (ds * ds) @ nb
-            u = np.concatenate([((e * ds).sum(axis=1))[:, None], u_c], axis=1)
+            f[:, 0, 1:] = f[:, 1:, 0] = np.multiply(dcw, ds, out=tmp) @ b
+            f[:, 0, 0] = np.multiply(ds, ds, out=tmp) @ nb
+            u = np.concatenate([np.multiply(e, ds, out=tmp).sum(axis=1)[:, None], u_c], axis=1)
         f = f.astype(np.float64)
         u = u.astype(np.float64)
-        nll = np.where(np.isfinite(nll), nll, np.inf)
         if best is None:
             best = [theta.copy(), nll, f, u]
         else:
@@ -221,7 +246,7 @@ def _scoring(p: np.ndarray, noise: np.ndarray, b: np.ndarray, c: np.ndarray, g_f
         theta[:, q - pp:] = np.minimum(theta[:, q - pp:], c_max)
     th = best[0]
     if s is None:
-        return None, th, best[1], best[2]
+        return None, th, best[1], None
     return th[:, 0], th[:, 1:], best[1], best[2]
 
 
@@ -253,15 +278,18 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     #    over all windows and depths at once), then the Whittle likelihood profiled over the texture at
     #    the best few, at low frequencies (where it changes slowly from one stack depth to the next)
     k = spectra.n_depths
-    low = np.hypot(spectra.kv, spectra.ku) <= settings.coarse_max_freq
+    low = np.flatnonzero(np.hypot(spectra.kv, spectra.ku) <= settings.coarse_max_freq)
     bl = b[low]
-    rss = _coarse_rss(logs[:, low], w[:, low], np.log(np.maximum(spectra.g_self[:, low], 1e-30)), bl)
+    # the low bins' columns, C-ordered (a boolean column index gives Fortran order, which slows every
+    # element-wise product with the C-ordered model arrays)
+    p_l, noise_l, logs_l, w_l = (np.take(a, low, axis=1) for a in (p, noise, logs, w))
+    rss = _coarse_rss(logs_l, w_l, np.log(np.maximum(spectra.g_self[:, low], 1e-30)), bl)
     top = np.argsort(rss, axis=1)[:, :settings.coarse_candidates]                       # (N, C)
     n_c = top.shape[1]
     rows = np.repeat(np.arange(n_win), n_c)
-    g_c = spectra.g_self[top.ravel()][:, low]                                           # (N C, M_low)
-    c_start = np.minimum(_smooth_fit(logs[rows][:, low], np.log(np.maximum(g_c, 1e-30)), bl, w[rows][:, low]), c_max)
-    _, _, nll_c, _ = _scoring(p[rows][:, low], noise[rows][:, low], bl, c_start, lambda _s: (g_c, None), None,
+    g_c = np.take(spectra.g_self[top.ravel()], low, axis=1)                             # (N C, M_low)
+    c_start = np.minimum(_smooth_fit(logs_l[rows], np.log(np.maximum(g_c, 1e-30)), bl, w_l[rows]), c_max)
+    _, _, nll_c, _ = _scoring(p_l[rows], noise_l[rows], bl, c_start, lambda _s: (g_c, None), None,
                               settings.coarse_iterations, 0.0, 0.0, c_max, nb[low])
     nll_c = nll_c.reshape(n_win, n_c)
     best_c = np.argmin(nll_c, axis=1)

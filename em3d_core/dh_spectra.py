@@ -154,9 +154,15 @@ class WindowSpectra:
         s = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.n_depths - 1)
         k0 = np.minimum(np.floor(s).astype(int), self.n_depths - 2)
         t = (s - k0)[:, None].astype(np.float32)
-        g0, g1, gx = self.g_self[k0], self.g_self[k0 + 1], self.g_cross[k0]
-        g = (1 - t) ** 2 * g0 + t ** 2 * g1 + 2 * t * (1 - t) * gx
-        dg = -2 * (1 - t) * g0 + 2 * t * g1 + 2 * (1 - 2 * t) * gx
+        g0, g1, gx = np.take(self.g_self, k0, axis=0), np.take(self.g_self, k0 + 1, axis=0), np.take(self.g_cross, k0, axis=0)
+        # g = (1 - t)^2 g0 + t^2 g1 + 2 t (1 - t) gx and its derivative, summed in place in that order
+        tmp = np.empty_like(g0)
+        g = np.multiply((1 - t) ** 2, g0)
+        g += np.multiply(t ** 2, g1, out=tmp)
+        g += np.multiply(2 * t * (1 - t), gx, out=tmp)
+        dg = np.multiply(-2 * (1 - t), g0, out=g0)
+        dg += np.multiply(2 * t, g1, out=g1)
+        dg += np.multiply(2 * (1 - 2 * t), gx, out=gx)
         return g, dg
 
     def depth_of(self, s: np.ndarray) -> np.ndarray:
