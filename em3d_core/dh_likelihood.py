@@ -283,12 +283,13 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     # the low bins' columns, C-ordered (a boolean column index gives Fortran order, which slows every
     # element-wise product with the C-ordered model arrays)
     p_l, noise_l, logs_l, w_l = (np.take(a, low, axis=1) for a in (p, noise, logs, w))
-    rss = _coarse_rss(logs_l, w_l, np.log(np.maximum(spectra.g_self[:, low], 1e-30)), bl)
+    log_g_l = np.take(spectra.log_g_self, low, axis=1)
+    rss = _coarse_rss(logs_l, w_l, log_g_l, bl)
     top = np.argsort(rss, axis=1)[:, :settings.coarse_candidates]                       # (N, C)
     n_c = top.shape[1]
     rows = np.repeat(np.arange(n_win), n_c)
-    g_c = np.take(spectra.g_self[top.ravel()], low, axis=1)                             # (N C, M_low)
-    c_start = np.minimum(_smooth_fit(logs_l[rows], np.log(np.maximum(g_c, 1e-30)), bl, w_l[rows]), c_max)
+    g_c = np.take(spectra.g_self, low, axis=1)[top.ravel()]                             # (N C, M_low)
+    c_start = np.minimum(_smooth_fit(logs_l[rows], log_g_l[top.ravel()], bl, w_l[rows]), c_max)
     _, _, nll_c, _ = _scoring(p_l[rows], noise_l[rows], bl, c_start, lambda _s: (g_c, None), None,
                               settings.coarse_iterations, 0.0, 0.0, c_max, nb[low])
     nll_c = nll_c.reshape(n_win, n_c)
@@ -297,7 +298,7 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     s0 = j.astype(np.float64)
     # the texture at the chosen depth over all bins (the low bins' fit does not extrapolate), then both
     g_0 = spectra.g_self[j]
-    c_start = np.minimum(_smooth_fit(logs, np.log(np.maximum(g_0, 1e-30)), b, w), c_max)
+    c_start = np.minimum(_smooth_fit(logs, spectra.log_g_self[j], b, w), c_max)
     _, c_coarse, _, _ = _scoring(p, noise, b, c_start, lambda _s: (g_0, None), None, settings.coarse_iterations,
                                  0.0, 0.0, c_max, nb)
     # 2. refinement: Whittle likelihood, all bins, noise included

@@ -133,6 +133,12 @@ class WindowSpectra:
         is the noise's transfer (:attr:`g_noise`)."""
         return self.g_noise
 
+    @functools.cached_property
+    def log_g_self(self) -> np.ndarray:
+        """(K, M) float32 ``log G_kk`` (floored at 1e-30): the log-spectrum regressions' offsets, computed once
+        per stack and window size."""
+        return np.log(np.maximum(self.g_self, 1e-30))
+
     @property
     def n_bins(self) -> np.ndarray:
         """(M,) bins in each entry: 1 for single bins, the group's size for grouped ones."""
