@@ -169,14 +169,17 @@ def _scoring(p: np.ndarray, noise: np.ndarray, b: np.ndarray, c: np.ndarray, g_f
     a fit of c alone returns None for F (its callers read c and the NLL; the last evaluation then
     skips the derivatives).
 
-    The element-wise work runs in place in six (N, M) float32 buffers, each product as the expression
-    ``lambda``, its reciprocal and the score's residual ``P / lambda - 1`` spell it (the same numbers as
-    the expressions written out, without a fresh temporary per operation)."""
+    The element-wise work runs in place in six (N, M) float32 buffers (``lambda``, its reciprocal, the
+    score's residual ``P / lambda - 1``, ...; no fresh temporary per operation); the counts nb are in the
+    basis's products ``nb b_i`` and ``nb b_i b_j`` (i <= j: F is symmetric), not in each window's terms."""
     pp = b.shape[1]
     n_win = p.shape[0]
-    bb = (b[:, :, None] * b[:, None, :]).reshape(b.shape[0], pp * pp)
+    iu, ju = np.triu_indices(pp)
+    bw = b * nb[:, None]                                       # (M, p) the basis, each entry counted nb times
+    bbw = b[:, iu] * bw[:, ju]                                 # (M, p (p + 1) / 2) its distinct column products
     theta = c.astype(np.float64) if s is None else np.concatenate([s[:, None], c], axis=1).astype(np.float64)
     q = theta.shape[1]
+    o = q - pp                                                 # c's first index in theta
     mu = np.full(n_win, 1e-3)
     best = None
     tex, sig, lam, inv, res, tmp = (np.empty(p.shape, np.float32) for _ in range(6))
@@ -202,25 +205,21 @@ def _scoring(p: np.ndarray, noise: np.ndarray, b: np.ndarray, c: np.ndarray, g_f
             best[0][better], best[1][better] = theta[better], nll[better]
             break
         # d log lambda / d c_i = b_i dc and d log lambda / d s = ds: the Fisher information and the score
-        # as matrix products with the basis (no (N, q, M) stack of derivatives)
+        # as matrix products with the basis, each entry's count nb in it (no (N, q, M) stack of derivatives)
         dc = np.multiply(sig, inv, out=sig)
-        res -= 1.0
-        e = np.multiply(res, nb, out=res)                      # nb (P / lambda - 1)
-        dcw = np.multiply(dc, nb, out=lam)
-        f_cc = (np.multiply(dcw, dc, out=tmp) @ bb).reshape(n_win, pp, pp)
-        u_c = np.multiply(e, dc, out=tmp) @ b
-        if s is None:
-            f, u = f_cc, u_c
-        else:
+        res -= 1.0                                             # P / lambda - 1
+        f = np.empty((n_win, q, q))
+        u = np.empty((n_win, q))
+        f_cc = np.multiply(dc, dc, out=lam) @ bbw              # the distinct entries of the symmetric F_cc
+        f[:, o + iu, o + ju] = f_cc
+        f[:, o + ju, o + iu] = f_cc
+        u[:, o:] = np.multiply(res, dc, out=tmp) @ bw
+        if s is not None:
             ds = np.multiply(tex, dg, out=tex)
             ds *= inv
-            f = np.empty((n_win, q, q), np.float32)
-            f[:, 1:, 1:] = f_cc
-            f[:, 0, 1:] = f[:, 1:, 0] = np.multiply(dcw, ds, out=tmp) @ b
+            f[:, 0, 1:] = f[:, 1:, 0] = np.multiply(dc, ds, out=tmp) @ bw
             f[:, 0, 0] = np.multiply(ds, ds, out=tmp) @ nb
-            u = np.concatenate([np.multiply(e, ds, out=tmp).sum(axis=1)[:, None], u_c], axis=1)
-        f = f.astype(np.float64)
-        u = u.astype(np.float64)
+            u[:, 0] = np.multiply(res, ds, out=tmp) @ nb
         if best is None:
             best = [theta.copy(), nll, f, u]
         else:
@@ -243,7 +242,7 @@ def _scoring(p: np.ndarray, noise: np.ndarray, b: np.ndarray, c: np.ndarray, g_f
         theta = best[0] + step
         if s is not None:
             theta[:, 0] = np.clip(theta[:, 0], 0.0, s_max)
-        theta[:, q - pp:] = np.minimum(theta[:, q - pp:], c_max)
+        theta[:, o:] = np.minimum(theta[:, o:], c_max)
     th = best[0]
     if s is None:
         return None, th, best[1], None

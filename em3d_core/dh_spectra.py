@@ -134,6 +134,14 @@ class WindowSpectra:
         return self.g_noise
 
     @functools.cached_property
+    def transfer_poly(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A, B, C), each (K - 1, M) float32: ``G(t) = A + B t + C t^2`` on each interval between stack depths,
+        ``A = G_00``, ``B = 2 (G_01 - G_00)``, ``C = G_00 + G_11 - 2 G_01`` (computed in float64; once per
+        stack and window size)."""
+        g0, g1, gx = (np.asarray(x, dtype=np.float64) for x in (self.g_self[:-1], self.g_self[1:], self.g_cross))
+        return tuple(x.astype(np.float32) for x in (g0, 2.0 * (gx - g0), g0 + g1 - 2.0 * gx))
+
+    @functools.cached_property
     def log_g_self(self) -> np.ndarray:
         """(K, M) float32 ``log G_kk`` (floored at 1e-30): the log-spectrum regressions' offsets, computed once
         per stack and window size."""
@@ -160,16 +168,14 @@ class WindowSpectra:
         s = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.n_depths - 1)
         k0 = np.minimum(np.floor(s).astype(int), self.n_depths - 2)
         t = (s - k0)[:, None].astype(np.float32)
-        g0, g1, gx = np.take(self.g_self, k0, axis=0), np.take(self.g_self, k0 + 1, axis=0), np.take(self.g_cross, k0, axis=0)
-        # g = (1 - t)^2 g0 + t^2 g1 + 2 t (1 - t) gx and its derivative, summed in place in that order
-        tmp = np.empty_like(g0)
-        g = np.multiply((1 - t) ** 2, g0)
-        g += np.multiply(t ** 2, g1, out=tmp)
-        g += np.multiply(2 * t * (1 - t), gx, out=tmp)
-        dg = np.multiply(-2 * (1 - t), g0, out=g0)
-        dg += np.multiply(2 * t, g1, out=g1)
-        dg += np.multiply(2 * (1 - 2 * t), gx, out=gx)
-        return g, dg
+        # G = A + t (B + t C) and dG/dt = B + 2 t C, from the interval's tables (:attr:`transfer_poly`)
+        a, bq, cq = (np.take(x, k0, axis=0) for x in self.transfer_poly)
+        cq *= t
+        bq += cq
+        dg = np.add(bq, cq)
+        bq *= t
+        a += bq
+        return a, dg
 
     def depth_of(self, s: np.ndarray) -> np.ndarray:
         """Depth (m) at fractional stack positions ``s`` (linear in 1/z between the stack's depths)."""
