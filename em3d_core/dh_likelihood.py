@@ -267,10 +267,18 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     p = periodograms(patches, spectra, workers=workers)
     noise = (np.asarray(noise_var, dtype=np.float32)[:, None] * spectra.g_noise[None, :])
     # starts from the log of the noise-subtracted periodogram (a textureless window starts textureless)
-    logs = np.log(np.maximum(p - noise, np.float32(0.1) * noise) + np.float32(1e-30))
+    logs = np.subtract(p, noise)
+    np.maximum(logs, np.float32(0.1) * noise, out=logs)
+    logs += np.float32(1e-30)
+    np.log(logs, out=logs)
     nb = spectra.n_bins
     # each bin's share of signal, squared, times its count: the weights of the log-spectrum regressions
-    w = np.square(np.clip(1.0 - noise / np.maximum(p, 1e-30), 0.0, 1.0)) * nb
+    w = np.maximum(p, np.float32(1e-30))
+    np.divide(noise, w, out=w)
+    np.subtract(1.0, w, out=w)
+    np.clip(w, 0.0, 1.0, out=w)
+    np.square(w, out=w)
+    w *= nb
     b = _basis(spectra, settings)
     c_max = _falling(settings)
     # 1. coarse search. Every stack depth ranked by a weighted log-spectrum regression (matrix products

@@ -156,7 +156,15 @@ class WindowSpectra:
         """(N, M) the means over each entry's bins of the periodograms ``power`` (N, bins.size)."""
         if self.group_starts is None:
             return power
-        return np.add.reduceat(power, self.group_starts, axis=1) / self.counts
+        # the single bins lead (a group's key sorts after every single bin's): copied, the groups summed
+        ns = int(np.argmax(self.counts > 1)) if np.any(self.counts > 1) else self.counts.size
+        out = np.empty((power.shape[0], self.counts.size), np.result_type(power.dtype, self.counts.dtype))
+        out[:, :ns] = power[:, :ns]
+        if ns < self.counts.size:
+            first = self.group_starts[ns]
+            np.divide(np.add.reduceat(power[:, first:], self.group_starts[ns:] - first, axis=1), self.counts[ns:],
+                      out=out[:, ns:])
+        return out
 
     @property
     def n_depths(self) -> int:
