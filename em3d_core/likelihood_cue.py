@@ -10,6 +10,8 @@ little collect). A frame without any valid window has no DH signal:
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from em3d_core.camera import Camera, CueSettings
@@ -34,6 +36,16 @@ MAX_FREQ = 0.5
 #: above this frequency (cycles/pixel) the estimator groups the bins (3 x 3 blocks of the grid,
 #: :func:`em3d_core.dh_spectra.window_spectra`): the DH transfer is below 1e-4 of its peak there
 GROUP_ABOVE = 0.25
+
+
+@functools.lru_cache(maxsize=1)
+def _blas_controller():
+    """threadpoolctl's controller of the loaded BLAS libraries, built once (``threadpool_limits`` looks
+    them up again on every call: ~1.5 ms a frame)."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
 
 NO_DH_SIGNAL = ("no double-helix signal in this frame (every depth-cue window fails the null test): "
                 "is the camera file's PSF stack right, and does the frame come through the DH lens?")
@@ -85,11 +97,9 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
             for f in fields:
                 out[f][a:b] = getattr(fit, f)
 
-        from threadpoolctl import threadpool_limits
-
         # one BLAS thread per batch: the batches run on every core already, and OpenBLAS's own threads on
         # top of them cost 2.7x on a full frame (2 cores: 2.18 s against 0.82 s)
-        with threadpool_limits(limits=1, user_api="blas"):
+        with _blas_controller().limit(limits=1, user_api="blas"):
             map_parallel(chunk, range(0, n, _CHUNK), threads=None if workers is None or workers < 0 else workers)
     pos = out["position"].reshape(gv, gu)
     raw = out["depth_m"].reshape(gv, gu)
