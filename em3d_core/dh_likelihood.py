@@ -102,8 +102,7 @@ def periodograms(patches: np.ndarray, spectra: WindowSpectra, *, workers: int = 
     y += x[:, 1:-1, 2:]
     y -= 4 * x[:, 1:-1, 1:-1]
     y *= spectra.taper.astype(np.float32)
-    x = y
-    f = sfft.rfft2(x, workers=workers, overwrite_x=True).reshape(x.shape[0], -1)[:, spectra.bins]
+    f = sfft.rfft2(y, workers=workers, overwrite_x=True).reshape(y.shape[0], -1)[:, spectra.bins]
     p = np.square(f.real)
     p += np.square(f.imag)
     return spectra.aggregate(p)

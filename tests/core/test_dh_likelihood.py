@@ -83,6 +83,40 @@ def test_expected_periodogram_is_the_mean_of_many(stack):
     assert np.std(ratio) < 1.5 / np.sqrt(reps)          # the periodogram's own spread, 1/sqrt(reps)
 
 
+def test_transfer_between_stack_depths_is_the_interpolated_psfs_spectrum(stack):
+    """G(s) and dG/ds against the interpolated PSF's spectrum written out in float64,
+    (1 - t)^2 G_00 + t^2 G_11 + 2 t (1 - t) G_01 and its t-derivative, at stack depths, between them
+    and at both ends of the stack (to float32 rounding of the largest entry)."""
+    sp = window_spectra(stack, WIN, taper_alpha=0.25, group_above=0.25)
+    k = sp.n_depths
+    s = np.array([0.0, 0.3, 5.5, 7.0, 11.97, k - 1.5, k - 1.0])
+    g, dg = sp.transfer(s)
+    k0 = np.minimum(np.floor(s).astype(int), k - 2)
+    t = (s - k0)[:, None]
+    g0, g1, gx = (np.asarray(a, dtype=np.float64) for a in (sp.g_self[k0], sp.g_self[k0 + 1], sp.g_cross[k0]))
+    want = (1 - t) ** 2 * g0 + t ** 2 * g1 + 2 * t * (1 - t) * gx
+    want_d = -2 * (1 - t) * g0 + 2 * t * g1 + 2 * (1 - 2 * t) * gx
+    scale = np.abs(want).max(axis=1, keepdims=True)
+    assert np.max(np.abs(g - want) / scale) < 1e-6
+    assert np.max(np.abs(dg - want_d) / scale) < 1e-6
+    at_depth = np.isin(s, np.arange(k))
+    assert np.allclose(g[at_depth], sp.g_self[s[at_depth].astype(int)], rtol=1e-6, atol=1e-6 * scale.max())
+
+
+def test_grouped_entries_are_their_bins_mean(stack):
+    """aggregate(): each grouped entry is the mean of its bins (an independent loop over the entries),
+    a single bin its own value exactly."""
+    sp = window_spectra(stack, WIN, taper_alpha=0.25, group_above=0.25)
+    assert sp.counts is not None and np.any(sp.counts > 1) and np.any(sp.counts == 1)
+    power = np.random.default_rng(0).exponential(size=(3, sp.bins.size)).astype(np.float32)
+    got = sp.aggregate(power)
+    ends = np.r_[sp.group_starts[1:], sp.bins.size]
+    want = np.stack([power[:, a:e].astype(np.float64).mean(axis=1) for a, e in zip(sp.group_starts, ends)], axis=1)
+    assert got.shape == want.shape and np.allclose(got, want, rtol=1e-6)
+    single = sp.counts == 1
+    assert np.array_equal(got[:, single], power[:, sp.group_starts[single]])
+
+
 @pytest.mark.parametrize("z", [0.62, 1.1])
 def test_depth_unbiased_with_honest_sigma(stack, camera, z):
     """Windows of a plane at z: the accepted depths scatter about z by their own sigma (z-score SD in
