@@ -5,6 +5,7 @@ Each module of this package is one area and runs alone as ``python -m benchmark.
 ============  =================================================================================
 ``cli``       the whole ``em3d reconstruct`` process on a full frame, split into imports, read,
               reconstruct, write and figures
+``cue``       the likelihood depth cue on a full frame (2009 windows), 1 thread and one per core
 ``dataset``   ``em3d dataset generate`` throughput, samples per minute with 1 and 2 workers
 ``polarimetry``  a full frame's polarimetry, every demosaicking method, time and accuracy
 ``psf``       the em3d-prototype PSF stack, cold and from the cache

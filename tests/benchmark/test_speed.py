@@ -27,7 +27,7 @@ def test_the_package_holds_every_area_and_each_parses_its_own_argv(capsys):
     import pytest
 
     areas = [p.stem for p in speed_modules()]
-    assert {"dataset", "polarimetry", "psf", "reconstruct", "simulate"} <= set(areas), areas
+    assert {"cue", "dataset", "polarimetry", "psf", "reconstruct", "simulate"} <= set(areas), areas
     assert speed_modules(["psf"]) == [HERE / "psf.py"]
     for area in areas:
         mod = importlib.import_module(f"benchmark.speed.{area}")
