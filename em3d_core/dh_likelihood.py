@@ -95,10 +95,14 @@ def periodograms(patches: np.ndarray, spectra: WindowSpectra, *, workers: int = 
     """(N, M) float32 ``|FFT(w D x)|^2`` of each patch (N, n, n) at the model's bins (``D`` the
     prewhitening Laplacian; grouped bins: their mean)."""
     x = np.asarray(patches, dtype=np.float32)
-    # prewhitened: the Laplacian's valid part (n - 2 samples; the model's lags see the same kernel)
-    x = (x[:, :-2, 1:-1] + x[:, 2:, 1:-1] + x[:, 1:-1, :-2] + x[:, 1:-1, 2:] - 4 * x[:, 1:-1, 1:-1])
-    x *= spectra.taper.astype(np.float32)
-    f = sfft.rfft2(x, workers=workers, overwrite_x=True).reshape(x.shape[0], -1)[:, spectra.bins]
+    # prewhitened: the Laplacian's valid part (n - 2 samples; the model's lags see the same kernel),
+    # summed in place in the order a + b + c + d - 4 e
+    y = np.add(x[:, :-2, 1:-1], x[:, 2:, 1:-1])
+    y += x[:, 1:-1, :-2]
+    y += x[:, 1:-1, 2:]
+    y -= 4 * x[:, 1:-1, 1:-1]
+    y *= spectra.taper.astype(np.float32)
+    f = sfft.rfft2(y, workers=workers, overwrite_x=True).reshape(y.shape[0], -1)[:, spectra.bins]
     p = np.square(f.real)
     p += np.square(f.imag)
     return spectra.aggregate(p)
@@ -154,48 +158,67 @@ def _coarse_rss(logs: np.ndarray, w: np.ndarray, logg: np.ndarray, b: np.ndarray
 
 def _scoring(p: np.ndarray, noise: np.ndarray, b: np.ndarray, c: np.ndarray, g_fn, s: np.ndarray | None,
              iterations: int, max_step: float, s_max: float, c_max: np.ndarray, nb: np.ndarray
-             ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray]:
+             ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, np.ndarray | None]:
     """Damped Fisher scoring (Levenberg-Marquardt, per window) of the Whittle likelihood of
     ``lambda = exp(b c) G(s) + noise``: a step is kept only where it lowers the window's NLL.
 
     ``g_fn(s)`` gives (G, dG/ds) (N, M); ``s`` None fits c alone with G = g_fn(None)[0]; ``c_max``
     (p,) upper bounds of c (the projection of each step onto them); ``nb`` (M,) the bins in each entry
-    (a group of n bins counts n times). Returns (s, c, nll (N,), F (N, q, q)) at the best point found."""
+    (a group of n bins counts n times). Returns (s, c, nll (N,), F (N, q, q)) at the best point found;
+    a fit of c alone returns None for F (its callers read c and the NLL; the last evaluation then
+    skips the derivatives).
+
+    The element-wise work runs in place in six (N, M) float32 buffers (``lambda``, its reciprocal, the
+    score's residual ``P / lambda - 1``, ...; no fresh temporary per operation); the counts nb are in the
+    basis's products ``nb b_i`` and ``nb b_i b_j`` (i <= j: F is symmetric), not in each window's terms."""
     pp = b.shape[1]
     n_win = p.shape[0]
-    bb = (b[:, :, None] * b[:, None, :]).reshape(b.shape[0], pp * pp)
+    iu, ju = np.triu_indices(pp)
+    bw = b * nb[:, None]                                       # (M, p) the basis, each entry counted nb times
+    bbw = b[:, iu] * bw[:, ju]                                 # (M, p (p + 1) / 2) its distinct column products
     theta = c.astype(np.float64) if s is None else np.concatenate([s[:, None], c], axis=1).astype(np.float64)
     q = theta.shape[1]
+    o = q - pp                                                 # c's first index in theta
     mu = np.full(n_win, 1e-3)
     best = None
+    tex, sig, lam, inv, res, tmp = (np.empty(p.shape, np.float32) for _ in range(6))
     for it in range(iterations + 1):
         s_cur = None if s is None else theta[:, 0]
         c_cur = theta if s is None else theta[:, 1:]
         g, dg = g_fn(s_cur)
-        tex = np.exp(np.clip(c_cur.astype(np.float32) @ b.T, -60, 60))   # (N, M)
-        sig = tex * g
-        lam = sig + noise
-        inv = 1.0 / lam
-        nll = ((np.log(lam) + p * inv) @ nb).astype(np.float64)
-        # d log lambda / d c_i = b_i dc and d log lambda / d s = ds: the Fisher information and the score
-        # as matrix products with the basis (no (N, q, M) stack of derivatives)
-        dc = sig * inv
-        e = (p * inv - 1.0) * nb
-        dcw = dc * nb
-        f_cc = ((dcw * dc) @ bb).reshape(n_win, pp, pp)
-        u_c = (e * dc) @ b
-        if s is None:
-            f, u = f_cc, u_c
-        else:
-            ds = tex * dg * inv
-            f = np.empty((n_win, q, q), np.float32)
-            f[:, 1:, 1:] = f_cc
-            f[:, 0, 1:] = f[:, 1:, 0] = (dcw * ds) @ b
-            f[:, 0, 0] = (ds * ds) @ nb
-            u = np.concatenate([((e * ds).sum(axis=1))[:, None], u_c], axis=1)
-        f = f.astype(np.float64)
-        u = u.astype(np.float64)
+        np.matmul(c_cur.astype(np.float32), b.T, out=tex)
+        np.clip(tex, -60, 60, out=tex)
+        np.exp(tex, out=tex)                                   # (N, M) the texture's spectrum
+        np.multiply(tex, g, out=sig)
+        np.add(sig, noise, out=lam)
+        np.divide(1.0, lam, out=inv)
+        np.multiply(p, inv, out=res)                           # P / lambda
+        np.log(lam, out=lam)
+        lam += res
+        nll = (lam @ nb).astype(np.float64)                    # sum nb (log lambda + P / lambda)
         nll = np.where(np.isfinite(nll), nll, np.inf)
+        if it == iterations and s is None:                     # the NLL alone: F is not returned
+            if best is None:
+                return None, theta, nll, None
+            better = nll < best[1]
+            best[0][better], best[1][better] = theta[better], nll[better]
+            break
+        # d log lambda / d c_i = b_i dc and d log lambda / d s = ds: the Fisher information and the score
+        # as matrix products with the basis, each entry's count nb in it (no (N, q, M) stack of derivatives)
+        dc = np.multiply(sig, inv, out=sig)
+        res -= 1.0                                             # P / lambda - 1
+        f = np.empty((n_win, q, q))
+        u = np.empty((n_win, q))
+        f_cc = np.multiply(dc, dc, out=lam) @ bbw              # the distinct entries of the symmetric F_cc
+        f[:, o + iu, o + ju] = f_cc
+        f[:, o + ju, o + iu] = f_cc
+        u[:, o:] = np.multiply(res, dc, out=tmp) @ bw
+        if s is not None:
+            ds = np.multiply(tex, dg, out=tex)
+            ds *= inv
+            f[:, 0, 1:] = f[:, 1:, 0] = np.multiply(dc, ds, out=tmp) @ bw
+            f[:, 0, 0] = np.multiply(ds, ds, out=tmp) @ nb
+            u[:, 0] = np.multiply(res, ds, out=tmp) @ nb
         if best is None:
             best = [theta.copy(), nll, f, u]
         else:
@@ -218,10 +241,10 @@ def _scoring(p: np.ndarray, noise: np.ndarray, b: np.ndarray, c: np.ndarray, g_f
         theta = best[0] + step
         if s is not None:
             theta[:, 0] = np.clip(theta[:, 0], 0.0, s_max)
-        theta[:, q - pp:] = np.minimum(theta[:, q - pp:], c_max)
+        theta[:, o:] = np.minimum(theta[:, o:], c_max)
     th = best[0]
     if s is None:
-        return None, th, best[1], best[2]
+        return None, th, best[1], None
     return th[:, 0], th[:, 1:], best[1], best[2]
 
 
@@ -243,25 +266,37 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     p = periodograms(patches, spectra, workers=workers)
     noise = (np.asarray(noise_var, dtype=np.float32)[:, None] * spectra.g_noise[None, :])
     # starts from the log of the noise-subtracted periodogram (a textureless window starts textureless)
-    logs = np.log(np.maximum(p - noise, np.float32(0.1) * noise) + np.float32(1e-30))
+    logs = np.subtract(p, noise)
+    np.maximum(logs, np.float32(0.1) * noise, out=logs)
+    logs += np.float32(1e-30)
+    np.log(logs, out=logs)
     nb = spectra.n_bins
     # each bin's share of signal, squared, times its count: the weights of the log-spectrum regressions
-    w = np.square(np.clip(1.0 - noise / np.maximum(p, 1e-30), 0.0, 1.0)) * nb
+    w = np.maximum(p, np.float32(1e-30))
+    np.divide(noise, w, out=w)
+    np.subtract(1.0, w, out=w)
+    np.clip(w, 0.0, 1.0, out=w)
+    np.square(w, out=w)
+    w *= nb
     b = _basis(spectra, settings)
     c_max = _falling(settings)
     # 1. coarse search. Every stack depth ranked by a weighted log-spectrum regression (matrix products
     #    over all windows and depths at once), then the Whittle likelihood profiled over the texture at
     #    the best few, at low frequencies (where it changes slowly from one stack depth to the next)
     k = spectra.n_depths
-    low = np.hypot(spectra.kv, spectra.ku) <= settings.coarse_max_freq
+    low = np.flatnonzero(np.hypot(spectra.kv, spectra.ku) <= settings.coarse_max_freq)
     bl = b[low]
-    rss = _coarse_rss(logs[:, low], w[:, low], np.log(np.maximum(spectra.g_self[:, low], 1e-30)), bl)
+    # the low bins' columns, C-ordered (a boolean column index gives Fortran order, which slows every
+    # element-wise product with the C-ordered model arrays)
+    p_l, noise_l, logs_l, w_l = (np.take(a, low, axis=1) for a in (p, noise, logs, w))
+    log_g_l = np.take(spectra.log_g_self, low, axis=1)
+    rss = _coarse_rss(logs_l, w_l, log_g_l, bl)
     top = np.argsort(rss, axis=1)[:, :settings.coarse_candidates]                       # (N, C)
     n_c = top.shape[1]
     rows = np.repeat(np.arange(n_win), n_c)
-    g_c = spectra.g_self[top.ravel()][:, low]                                           # (N C, M_low)
-    c_start = np.minimum(_smooth_fit(logs[rows][:, low], np.log(np.maximum(g_c, 1e-30)), bl, w[rows][:, low]), c_max)
-    _, _, nll_c, _ = _scoring(p[rows][:, low], noise[rows][:, low], bl, c_start, lambda _s: (g_c, None), None,
+    g_c = np.take(spectra.g_self, low, axis=1)[top.ravel()]                             # (N C, M_low)
+    c_start = np.minimum(_smooth_fit(logs_l[rows], log_g_l[top.ravel()], bl, w_l[rows]), c_max)
+    _, _, nll_c, _ = _scoring(p_l[rows], noise_l[rows], bl, c_start, lambda _s: (g_c, None), None,
                               settings.coarse_iterations, 0.0, 0.0, c_max, nb[low])
     nll_c = nll_c.reshape(n_win, n_c)
     best_c = np.argmin(nll_c, axis=1)
@@ -269,7 +304,7 @@ def fit_windows(patches: np.ndarray, spectra: WindowSpectra, noise_var: np.ndarr
     s0 = j.astype(np.float64)
     # the texture at the chosen depth over all bins (the low bins' fit does not extrapolate), then both
     g_0 = spectra.g_self[j]
-    c_start = np.minimum(_smooth_fit(logs, np.log(np.maximum(g_0, 1e-30)), b, w), c_max)
+    c_start = np.minimum(_smooth_fit(logs, spectra.log_g_self[j], b, w), c_max)
     _, c_coarse, _, _ = _scoring(p, noise, b, c_start, lambda _s: (g_0, None), None, settings.coarse_iterations,
                                  0.0, 0.0, c_max, nb)
     # 2. refinement: Whittle likelihood, all bins, noise included

@@ -133,6 +133,20 @@ class WindowSpectra:
         is the noise's transfer (:attr:`g_noise`)."""
         return self.g_noise
 
+    @functools.cached_property
+    def transfer_poly(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(A, B, C), each (K - 1, M) float32: ``G(t) = A + B t + C t^2`` on each interval between stack depths,
+        ``A = G_00``, ``B = 2 (G_01 - G_00)``, ``C = G_00 + G_11 - 2 G_01`` (computed in float64; once per
+        stack and window size)."""
+        g0, g1, gx = (np.asarray(x, dtype=np.float64) for x in (self.g_self[:-1], self.g_self[1:], self.g_cross))
+        return tuple(x.astype(np.float32) for x in (g0, 2.0 * (gx - g0), g0 + g1 - 2.0 * gx))
+
+    @functools.cached_property
+    def log_g_self(self) -> np.ndarray:
+        """(K, M) float32 ``log G_kk`` (floored at 1e-30): the log-spectrum regressions' offsets, computed once
+        per stack and window size."""
+        return np.log(np.maximum(self.g_self, 1e-30))
+
     @property
     def n_bins(self) -> np.ndarray:
         """(M,) bins in each entry: 1 for single bins, the group's size for grouped ones."""
@@ -142,7 +156,15 @@ class WindowSpectra:
         """(N, M) the means over each entry's bins of the periodograms ``power`` (N, bins.size)."""
         if self.group_starts is None:
             return power
-        return np.add.reduceat(power, self.group_starts, axis=1) / self.counts
+        # the single bins lead (a group's key sorts after every single bin's): copied, the groups summed
+        ns = int(np.argmax(self.counts > 1)) if np.any(self.counts > 1) else self.counts.size
+        out = np.empty((power.shape[0], self.counts.size), np.result_type(power.dtype, self.counts.dtype))
+        out[:, :ns] = power[:, :ns]
+        if ns < self.counts.size:
+            first = self.group_starts[ns]
+            np.divide(np.add.reduceat(power[:, first:], self.group_starts[ns:] - first, axis=1), self.counts[ns:],
+                      out=out[:, ns:])
+        return out
 
     @property
     def n_depths(self) -> int:
@@ -154,10 +176,14 @@ class WindowSpectra:
         s = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.n_depths - 1)
         k0 = np.minimum(np.floor(s).astype(int), self.n_depths - 2)
         t = (s - k0)[:, None].astype(np.float32)
-        g0, g1, gx = self.g_self[k0], self.g_self[k0 + 1], self.g_cross[k0]
-        g = (1 - t) ** 2 * g0 + t ** 2 * g1 + 2 * t * (1 - t) * gx
-        dg = -2 * (1 - t) * g0 + 2 * t * g1 + 2 * (1 - 2 * t) * gx
-        return g, dg
+        # G = A + t (B + t C) and dG/dt = B + 2 t C, from the interval's tables (:attr:`transfer_poly`)
+        a, bq, cq = (np.take(x, k0, axis=0) for x in self.transfer_poly)
+        cq *= t
+        bq += cq
+        dg = np.add(bq, cq)
+        bq *= t
+        a += bq
+        return a, dg
 
     def depth_of(self, s: np.ndarray) -> np.ndarray:
         """Depth (m) at fractional stack positions ``s`` (linear in 1/z between the stack's depths)."""
