@@ -53,7 +53,7 @@ from em3d_core.reconstruct.integration import integrate_improved, integrate_pape
 from em3d_core.reconstruct.material import segment_results
 from em3d_core.reconstruct.polarimetry import PolarBranch, polarization_branch
 from em3d_core.reconstruct.result import STAGES, ReconstructionResult
-from em3d_core.reconstruct.segmentation import depth_edge_band, segment_frame
+from em3d_core.reconstruct.segmentation import depth_edge_band, edge_band_half_width, segment_frame
 from em3d_core.reconstruct.surface_index import improved_surface_index, paper_surface_index
 from em3d_core.runtime import SharedWork, map_parallel
 
@@ -185,7 +185,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         depth = integrate_paper(index.normals, completion.depth, seg.labels, solvable, camera, b)
     if improved and mask is None and camera.calibration is not None:
         # the pixels beside a depth discontinuity whose side the DH blur hides get no depth, not a wrong one
-        depth[depth_edge_band(seg, completion.depth, cue, 0.5 * camera.calibration.lobe_separation_px / b)] = np.nan
+        half = edge_band_half_width(camera.calibration.lobe_separation_px, b)
+        depth[depth_edge_band(seg, completion.depth, cue, half)] = np.nan
     clock.lap("integration")
 
     # 8 ------------------------------------------------------ material identification

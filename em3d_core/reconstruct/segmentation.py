@@ -26,8 +26,9 @@ from em3d_core.runtime import map_parallel
 from em3d_core.segmentation import (depth_clusters, depth_levels, relabel_by_size, segment, segments_from_mask,
                                     upsample_nearest, watershed_segments)
 
-__all__ = ["LEVEL_GAP_SIGMAS", "WATERSHED_BLOCK_PX", "Segmentation", "depth_edge_band", "depth_markers", "edge_strength",
-           "merge_segments_without_cue", "segment_frame", "watershed_edges"]
+__all__ = ["EDGE_SIGMA_PX", "LEVEL_GAP_SIGMAS", "WATERSHED_BLOCK_PX", "Segmentation", "depth_edge_band",
+           "depth_markers", "edge_band_half_width", "edge_strength", "merge_segments_without_cue", "segment_frame",
+           "watershed_edges"]
 
 
 #: working grids of more pixels than this (a full frame) are segmented on 2 x 2 blocks: the watershed
@@ -115,7 +116,12 @@ def depth_markers(cue: DepthCue, shape: tuple[int, int], b: int, jump_rel: float
     return level[markers]
 
 
-def edge_strength(dolp: np.ndarray, s0: np.ndarray, signal: np.ndarray, *, sigma_px: float = 2.0) -> np.ndarray:
+#: the watershed edge map's Gaussian derivative scale, working-grid pixels (:func:`edge_strength`)
+EDGE_SIGMA_PX = 2.0
+
+
+def edge_strength(dolp: np.ndarray, s0: np.ndarray, signal: np.ndarray, *,
+                  sigma_px: float = EDGE_SIGMA_PX) -> np.ndarray:
     """Edge map for the watershed: gradient magnitudes of DoLP and log S0 (Gaussian derivatives of
     ``sigma_px`` grid pixels), each scaled by its median.
 
@@ -236,16 +242,24 @@ def segment_frame(signal: np.ndarray, dolp: np.ndarray, s0: np.ndarray, continui
 
 
 
+def edge_band_half_width(lobe_separation_px: float, b: int) -> float:
+    """Half width (working-grid pixels) of :func:`depth_edge_band`: the DH PSF draws every edge twice,
+    half its lobe separation (sensor pixels) to either side, and the watershed's edge map blurs each
+    copy by its own scale (:data:`EDGE_SIGMA_PX`, two of them)."""
+    return 0.5 * float(lobe_separation_px) / b + 2.0 * EDGE_SIGMA_PX
+
+
 def depth_edge_band(seg: Segmentation, completed: np.ndarray, cue: DepthCue, half_width_px: float) -> np.ndarray:
     """Pixels whose side of a depth discontinuity the frame cannot tell: within ``half_width_px`` working
-    pixels of a boundary between two segments whose completed depths there differ by more than
-    :data:`LEVEL_GAP_SIGMAS` combined sigmas of their windows (each segment's median relative sigma
-    over the valid windows centred on it).
+    pixels (:func:`edge_band_half_width`) of a boundary between two segments whose completed depths
+    there differ by more than :data:`LEVEL_GAP_SIGMAS` combined sigmas of their windows (each
+    segment's median relative sigma over the valid windows centred on it).
 
     The DH PSF draws every edge twice, half its lobe separation to either side, in S0, DoLP and AoLP
-    alike: the watershed places the boundary within that band (on S13b's step, 0-7 working pixels off
-    along the edge), and a pixel given to the wrong side takes the other side's depth. The band is
-    left without depth rather than given a wrong one. Needs the cue's sigmas; (h, w) bool.
+    alike: the watershed places the boundary on either copy (on S13b's step, 0-9 working pixels off
+    along the edge, against half a lobe separation of 8.4), and a pixel given to the wrong side takes
+    the other side's depth. The band is left without depth rather than given a wrong one. Needs the
+    cue's sigmas; (h, w) bool.
     """
     labels = seg.labels
     band = np.zeros(labels.shape, bool)

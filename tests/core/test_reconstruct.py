@@ -389,3 +389,49 @@ def test_cli_frame_without_a_dh_signal_gets_no_depth(simulated, tmp_path):
     assert r.exit_code == 2, r.output
     assert "no double-helix signal" in r.output and len(r.output.strip().splitlines()) == 1
     assert not (tmp_path / "o").exists()
+
+
+def test_simulated_step_parts_the_two_depths_and_leaves_the_blurred_edge_without_depth(psf_stack, tmp_path):
+    """S13b's block 10 cm before its wall (the edge through the window's centre), 384 px, 4 spp, through
+    the likelihood cue: the DoLP sees no discontinuity (both faces face the camera), the cue's depth
+    levels do. Two segments, each object's level within 0.5 % (the issue's target; measured 0.12 % /
+    0.26 %), its relief within 3 mm (0.46 / 2.3 mm), the label change within the edge band's half width
+    of the true edge on most rows, no pixel of one side at the other's depth (99th percentile of |error|
+    under 5 mm; measured 2.6), and the band without depth costing 5-25 % of the pixels (measured 14 %)."""
+    from pathlib import Path
+
+    from conftest import HAS_MITSUBA
+    if not HAS_MITSUBA:
+        pytest.skip("mitsuba not installed (pip install 'em3d[sim]')")
+    from em3d_core.camera import load_camera
+    from em3d_core.io import read_raw
+    from em3d_core.metrics import load_truth, resample_truth, score
+    from em3d_core.reconstruct.segmentation import edge_band_half_width
+    from em3d_sim.simulate import simulate_scene
+
+    root = Path(__file__).resolve().parents[2]
+    simulate_scene(root / "scenes/s13_discontinuous_steps.toml", tmp_path / "sim", spp=4, roi=(1032, 832, 384, 384),
+                   psf_stack=psf_stack, progress=False)
+    cam = _likelihood_camera(load_camera(tmp_path / "sim" / "camera.toml"))
+    res = reconstruct(read_raw(tmp_path / "sim" / "raw.png"), cam, method="improved")
+    assert res.continuous and res.labels.max() == 2
+    save_result(res, tmp_path / "rec", figures=False)
+    m = score(tmp_path / "rec", tmp_path / "sim")
+    for obj in m["objects"]:
+        assert obj["normalized_depth_error"] < 0.005, obj
+        assert obj["relief_error_mm"] < 3.0, obj
+    assert 0.75 < m["depth"]["completeness"] < 0.95, m["depth"]
+    truth = resample_truth(load_truth(tmp_path / "sim"), res.labels.shape)
+    err = np.abs(res.depth - truth.z)[truth.mask & np.isfinite(res.depth)]
+    assert np.percentile(err, 99) < 0.005
+    half = edge_band_half_width(cam.calibration.lobe_separation_px, res.binning)
+    offsets = []
+    for row in range(res.labels.shape[0]):
+        true_edge = np.nonzero(np.diff(truth.object_id[row]))[0]
+        found = np.nonzero(np.diff(res.labels[row]))[0]
+        assert true_edge.size == 1 and found.size >= 1
+        offsets.append(np.min(np.abs(found - true_edge[0])))
+    offsets = np.array(offsets)
+    # the watershed follows one of the PSF's two copies of the edge: within the band on most rows
+    # (measured: 93 % of the rows, median 6.5 px, the farthest 17 px against a half width of 12.4)
+    assert np.mean(offsets <= half) > 0.8 and offsets.max() <= 2 * half, np.percentile(offsets, [50, 90, 100])
