@@ -285,4 +285,4 @@ def depth_edge_band(seg: Segmentation, completed: np.ndarray, cue: DepthCue, hal
         edge[dv:, du:] |= jump[:h - dv, :w - du]
     if not edge.any():
         return band
-    return ndimage.binary_dilation(edge, iterations=max(1, int(round(half_width_px)))) & (labels > 0)
+    return (ndimage.distance_transform_edt(~edge) <= half_width_px) & (labels > 0)
