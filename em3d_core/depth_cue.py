@@ -24,7 +24,8 @@ from em3d_core.camera import Calibration, Camera, CueSettings, depth_from_angle
 from em3d_core.cepstrum import cepstrum_rotation_batch, pool_neighbours, power_spectra
 from em3d_core.runtime import SharedWork, map_parallel
 
-__all__ = ["DepthCue", "s0_sliding_sum", "window_starts", "texture_snr", "texture_snr_grid", "diffraction_depth"]
+__all__ = ["DepthCue", "s0_sliding_sum", "window_starts", "window_sums", "texture_snr", "texture_snr_grid",
+           "diffraction_depth"]
 
 _CHUNK = 512  # windows per batch of FFTs (bounds memory: 512 x 96 x 96 float32 ~ 19 MB per buffer)
 _SHARED_BATCHES = 16  # at least this many batches when they are shared with another branch
@@ -163,6 +164,21 @@ def _window_sums(blocks: np.ndarray, bounds: np.ndarray, starts: np.ndarray, win
             - np.take(run, np.searchsorted(bounds, starts), axis=axis))
 
 
+def window_sums(a: np.ndarray, starts_v: np.ndarray, starts_u: np.ndarray, win: int, *, width: int | None = None,
+                square: bool = False) -> np.ndarray:
+    """(gv, gu) float64 sums of ``a`` (or of its squares) over the windows of ``win`` rows and ``width``
+    (default ``win``) columns starting at ``starts_v`` x ``starts_u``: block sums between the windows'
+    bounds, then differences of their running sums, so every sample is read once, not once per
+    overlapping window."""
+    width = win if width is None else int(width)
+    bv = np.unique(np.concatenate([starts_v, starts_v + win]))
+    bu = np.unique(np.concatenate([starts_u, starts_u + width]))
+    rows = _row_block_sums(a, bv, square=square)                                      # (nb, W)
+    cols = np.add.reduceat(rows[:, bu[0]:bu[-1]], bu[:-1] - bu[0], axis=1)
+    cols = _window_sums(cols, bu, starts_u, width, 1)                                 # (nb, gu)
+    return _window_sums(cols, bv, starts_v, win, 0)                                   # (gv, gu)
+
+
 def texture_snr_grid(img: np.ndarray, starts_v: np.ndarray, starts_u: np.ndarray, win: int, *,
                      gain_e_per_count: float, read_noise_e: float, pixels_summed: int = 4) -> np.ndarray:
     """:func:`texture_snr` of every ``win`` x ``win`` window of ``img`` at the given starts, (gv, gu).
@@ -173,20 +189,10 @@ def texture_snr_grid(img: np.ndarray, starts_v: np.ndarray, starts_u: np.ndarray
     """
     x = np.asarray(img, dtype=np.float32)
     d = x[:, 2:] - x[:, :-2]                               # float32, as in texture_snr
-    bv = np.unique(np.concatenate([starts_v, starts_v + win]))
-    bu = np.unique(np.concatenate([starts_u, starts_u + win]))
-    bu_d = np.unique(np.concatenate([starts_u, starts_u + win - 2]))
-
-    def window_sum(a: np.ndarray, cols_bounds: np.ndarray, width: int, square: bool = False) -> np.ndarray:
-        rows = _row_block_sums(a, bv, square=square)                          # (nb, W)
-        cols = np.add.reduceat(rows[:, cols_bounds[0]:cols_bounds[-1]], cols_bounds[:-1] - cols_bounds[0], axis=1)
-        cols = _window_sums(cols, cols_bounds, starts_u, width, 1)            # (nb, gu)
-        return _window_sums(cols, bv, starts_v, win, 0)                       # (gv, gu)
-
     n_x, n_d = float(win * win), float(win * (win - 2))
-    mean = np.maximum(window_sum(x, bu, win) / n_x, 0.0)
-    md = window_sum(d, bu_d, win - 2) / n_d
-    var_d = np.maximum(window_sum(d, bu_d, win - 2, square=True) / n_d - md ** 2, 0.0)
+    mean = np.maximum(window_sums(x, starts_v, starts_u, win) / n_x, 0.0)
+    md = window_sums(d, starts_v, starts_u, win, width=win - 2) / n_d
+    var_d = np.maximum(window_sums(d, starts_v, starts_u, win, width=win - 2, square=True) / n_d - md ** 2, 0.0)
     g = float(gain_e_per_count)
     var_noise = mean / g + pixels_summed * (read_noise_e / g) ** 2
     with np.errstate(divide="ignore", invalid="ignore"):

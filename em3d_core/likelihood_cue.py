@@ -8,10 +8,10 @@ depths), away from the stack's margin depths beyond it (where the estimates of w
 little collect), and the window fits the model's premise, a texture over the whole window: at
 least :data:`MIN_LIT_SHARE` of it lit (:data:`LIT_NOISE_SIGMAS` times the read noise of the sliding
 2 x 2 sum: light, not noise; a threshold relative to the frame's brightest pixels would call a dim
-diffuse plane beside a specular highlight dark). (The cepstrum's texture-SNR floor is not applied: on 1 px texture through the
-DH the two-column differences it measures fall below it on windows the fit reads honestly,
-``benchmark.cue_efficiency``: coverage 0.86 to 0 at 1.4 m, contrast 0.3.) A frame without any valid
-window has no DH signal: :func:`require_dh_signal` says so.
+diffuse plane beside a specular highlight dark). (The cepstrum's texture-SNR floor is not applied: on
+1 px texture through the DH the two-column differences it measures fall below it on windows the fit
+reads honestly, ``benchmark.cue_efficiency``: coverage 0.86 to 0 at 1.4 m, contrast 0.3.) A frame
+without any valid window has no DH signal: :func:`require_dh_signal` says so.
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ import numpy as np
 
 from em3d_core.camera import Camera, CueSettings
 from em3d_core.cue_bound import raw_noise_var
-from em3d_core.depth_cue import DepthCue, texture_snr_grid, window_starts
+from em3d_core.depth_cue import DepthCue, texture_snr_grid, window_starts, window_sums
 from em3d_core.dh_likelihood import LikelihoodSettings, fit_windows
 from em3d_core.dh_spectra import window_spectra
 from em3d_core.errors import InputError
@@ -142,14 +142,9 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
 
 
 def lit_share(img: np.ndarray, starts_v: np.ndarray, starts_u: np.ndarray, win: int, level: float) -> np.ndarray:
-    """(gv, gu) share of each ``win`` x ``win`` window's pixels above ``level`` (counts), from an
-    integral image."""
-    lit = (np.asarray(img) > level).astype(np.int64)
-    c = np.zeros((lit.shape[0] + 1, lit.shape[1] + 1), np.int64)
-    np.cumsum(np.cumsum(lit, axis=0), axis=1, out=c[1:, 1:])
-    v0, u0 = np.asarray(starts_v)[:, None], np.asarray(starts_u)[None, :]
-    total = c[v0 + win, u0 + win] - c[v0, u0 + win] - c[v0 + win, u0] + c[v0, u0]
-    return total / float(win * win)
+    """(gv, gu) share of each ``win`` x ``win`` window's pixels above ``level`` (counts)."""
+    lit = (np.asarray(img) > level).astype(np.float32)
+    return window_sums(lit, starts_v, starts_u, win) / float(win * win)
 
 
 OUT_OF_RANGE = ("every depth-cue window that holds a double-helix signal lies at an end of the PSF stack's "
