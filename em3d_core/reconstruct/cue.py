@@ -17,7 +17,7 @@ from em3d_core.polarimetry import dark_level
 from em3d_core.reconstruct.grid import inside_cells
 
 __all__ = ["RESCUE_AGREE_REL", "RESCUE_BELOW_SHARE", "cue_branch", "prior_windows", "prior_weights",
-           "rescue_sparse_segments"]
+           "relative_precision", "rescue_sparse_segments"]
 
 
 def cue_branch(raw: np.ndarray, camera: Camera, *, pooled: bool, share=None, likelihood: bool = False
@@ -101,5 +101,10 @@ def prior_weights(cue: DepthCue, gi: np.ndarray, gj: np.ndarray, zc: np.ndarray,
     for the cepstrum (which reports no sigma)."""
     if cue.sigma_m is None:
         return np.full(zc.size, 1.0 / cfg.cue.cue_sigma_rel ** 2)
-    rel = cue.sigma_m[gi, gj] / zc
-    return 1.0 / np.maximum(rel, 1e-4) ** 2
+    return relative_precision(cue, gi, gj, zc)
+
+
+def relative_precision(cue: DepthCue, gi: np.ndarray, gj: np.ndarray, zc: np.ndarray) -> np.ndarray:
+    """``(sigma_m / z)^-2`` of a likelihood cue's windows (rows ``gi``, cols ``gj``, depths ``zc`` in m),
+    the relative sigma floored at 1e-4: the weight of a window's log depth."""
+    return 1.0 / np.maximum(cue.sigma_m[gi, gj] / zc, 1e-4) ** 2

@@ -25,6 +25,7 @@ from em3d_core.continuity import block_mean
 from em3d_core.depth_cue import DepthCue
 from em3d_core.disambiguation import wrap_angle
 from em3d_core.reconstruct.azimuth import RELIEF_DECISIVE, Azimuth
+from em3d_core.reconstruct.cue import relative_precision
 from em3d_core.reconstruct.grid import (bbox, cos_sin32, grid_rays, inside_cells, nearest_cells, normals_about_rays,
                                         segment_block_means, solve_grid, zenith_into)
 from em3d_core.reconstruct.integration import grazing_weights
@@ -123,8 +124,7 @@ def relief_index(k: int, labels: np.ndarray, dolp: np.ndarray, phi: np.ndarray, 
     ru = (cue.centres_u[gj] - off) / (b * d)
     target = np.log(cue.depth_m[gi, gj])
     # a likelihood cue's windows weigh by their own log-depth variance (sigma / z)^-2; the cepstrum's alike
-    wts = (np.ones(target.size) if cue.sigma_m is None
-           else 1.0 / np.square(np.maximum(cue.sigma_m[gi, gj], 1e-4 * cue.depth_m[gi, gj]) / cue.depth_m[gi, gj]))
+    wts = np.ones(target.size) if cue.sigma_m is None else relative_precision(cue, gi, gj, cue.depth_m[gi, gj])
     energy = None
     if s0 is not None:          # the texture's spectral energy scales with the squared shading
         energy = np.square(np.nan_to_num(block_mean(np.asarray(s0, np.float32), d), nan=0.0))
