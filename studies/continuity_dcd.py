@@ -66,7 +66,7 @@ def study_run(sim_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     from em3d_core.camera import load_camera
     from em3d_core.io import read_exr, read_raw
     from em3d_core.metrics import load_truth
-    from em3d_core.reconstruct import reconstruct
+    from em3d_core.reconstruct.polarimetry import polarization_branch
 
     camera = load_camera(sim_dir / "camera.toml")
     truth = load_truth(sim_dir)
@@ -77,15 +77,17 @@ def study_run(sim_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     lit = np.isfinite(truth.z)
     ideal = stokes_dolp(stokes["S0"], stokes["S1"], stokes["S2"])
     blurred = stokes_dolp(stokes["S0_blur"], stokes["S1_blur"], stokes["S2_blur"])
-    result = reconstruct(read_raw(sim_dir / "raw.png"), camera, method="paper")
-    measured = np.asarray(result.maps["dolp"], float)
+    # the paper method's stage 1 and its continuity test: what its reconstruction reports as DCD
+    pol = polarization_branch(read_raw(sim_dir / "raw.png"), camera, "paper", camera.reconstruction, edges=False,
+                              pol_vec=False)
+    measured = np.asarray(pol.dolp, float)
     row: dict[str, Any] = {"dcd_threshold_px": int(camera.reconstruction.segmentation.dcd_threshold_px),
                            "gdolp_threshold": float(camera.reconstruction.segmentation.gdolp_threshold),
                            "boundary_px": int(boundary.sum())}
     maps = {"boundary": boundary}
     for name, dolp in (("ideal", ideal), ("blurred", blurred), ("measured", measured)):
         if name == "measured":              # the reconstruction's own test (its signal mask)
-            g, dcd = result.maps["gdolp"], result.dcd
+            g, dcd = pol.continuity.gdolp, pol.continuity.dcd
         else:
             c = continuity_of(dolp, camera, factor, valid=lit)
             g, dcd = c.gdolp, c.dcd

@@ -241,7 +241,6 @@ def segment_frame(signal: np.ndarray, dolp: np.ndarray, s0: np.ndarray, continui
     return Segmentation(labels, regions)
 
 
-
 def edge_band_half_width(lobe_separation_px: float, b: int) -> float:
     """Half width (working-grid pixels) of :func:`depth_edge_band`: the DH PSF draws every edge twice,
     half its lobe separation (sensor pixels) to either side, and the watershed's edge map blurs each
