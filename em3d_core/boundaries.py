@@ -40,6 +40,9 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["MIN_GAP_REL", "SLOPE_FACTOR", "TOLERANCE_PX", "boundary_score", "label_boundaries", "mark_pairs",
+           "neighbour_pairs", "truth_boundaries"]
+
 #: a 4-neighbour pair within one object is a step when its 1/Z difference exceeds this many times the
 #: larger of its flanking pairs' (a plane gives 1 at any tilt, a sampled sphere's limb at most 2.41)
 SLOPE_FACTOR = 4.0
@@ -51,15 +54,15 @@ MIN_GAP_REL = 1e-3
 TOLERANCE_PX = 2.0
 
 
-def _pairs(a: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
+def neighbour_pairs(a: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
     """(first, second) of each 4-neighbour pair along ``axis`` (0: vertical, 1: horizontal)."""
     if axis == 0:
         return a[:-1], a[1:]
     return a[:, :-1], a[:, 1:]
 
 
-def _mark(pair: np.ndarray, axis: int, shape: tuple[int, ...]) -> np.ndarray:
-    """The (H, W) map with both pixels of every pair in ``pair`` (shape of :func:`_pairs`) set."""
+def mark_pairs(pair: np.ndarray, axis: int, shape: tuple[int, ...]) -> np.ndarray:
+    """The (H, W) map with both pixels of every pair in ``pair`` (shape of :func:`neighbour_pairs`) set."""
     out = np.zeros(shape, dtype=bool)
     if axis == 0:
         out[:-1] |= pair
@@ -74,7 +77,7 @@ def _flank_slopes(w: np.ndarray, ids: np.ndarray, axis: int) -> np.ndarray:
     """Per pair along ``axis``, the larger |1/Z difference| of its two flanking pairs that lie within
     one object (0 where neither flank exists or is of one object)."""
     dw = np.abs(np.diff(w, axis=axis))
-    a, b = _pairs(ids, axis)
+    a, b = neighbour_pairs(ids, axis)
     one = (a == b) & np.isfinite(dw)
     d = np.where(one, dw, 0.0)
     pad = [(0, 0), (0, 0)]
@@ -112,12 +115,12 @@ def truth_boundaries(z: np.ndarray, object_id: np.ndarray, scored: np.ndarray | 
     for axis in (0, 1):
         if z.shape[axis] < 3:
             continue
-        za, zb = _pairs(zz, axis)
+        za, zb = neighbour_pairs(zz, axis)
         with np.errstate(invalid="ignore"):
             gap = np.abs(zb - za) > min_gap_rel * 0.5 * (za + zb)
             step = np.abs(np.diff(w, axis=axis)) > slope_factor * _flank_slopes(w, ids, axis)
         jump = _judged(hit, scored, axis) & gap & step
-        boundary |= _mark(jump, axis, z.shape)
+        boundary |= mark_pairs(jump, axis, z.shape)
     return boundary
 
 
@@ -135,17 +138,17 @@ def label_boundaries(labels: np.ndarray, surface: np.ndarray | None = None, scor
     for axis in (0, 1):
         if lab.shape[axis] < 2:
             continue
-        a, b = _pairs(lab, axis)
-        out |= _mark((a != b) & (a > 0) & (b > 0) & _judged(surf, scored, axis), axis, lab.shape)
+        a, b = neighbour_pairs(lab, axis)
+        out |= mark_pairs((a != b) & (a > 0) & (b > 0) & _judged(surf, scored, axis), axis, lab.shape)
     return out
 
 
 def _judged(surface: np.ndarray, scored: np.ndarray | None, axis: int) -> np.ndarray:
     """Per pair along ``axis``: a surface on both pixels, and one of them scored (``scored`` None: any)."""
-    ha, hb = _pairs(surface, axis)
+    ha, hb = neighbour_pairs(surface, axis)
     if scored is None:
         return ha & hb
-    sa, sb = _pairs(np.asarray(scored, bool) & surface, axis)
+    sa, sb = neighbour_pairs(np.asarray(scored, bool) & surface, axis)
     return ha & hb & (sa | sb)
 
 

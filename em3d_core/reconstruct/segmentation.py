@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from em3d_core.boundaries import mark_pairs, neighbour_pairs
 from em3d_core.camera import Camera, Reconstruction
 from em3d_core.completion import median_inplace
 from em3d_core.continuity import Continuity, block_mean, block_share
@@ -271,17 +272,13 @@ def depth_edge_band(seg: Segmentation, completed: np.ndarray, cue: DepthCue, hal
     for k, cells in enumerate(seg.regions, start=1):
         vals = rel[cells & cue.valid]
         sig[k] = float(np.median(vals)) if vals.size else np.nan
-    h, w = labels.shape
-    pad_l, pad_z = np.pad(labels, 1, mode="edge"), np.pad(logz, 1, mode="edge")
     edge = np.zeros(labels.shape, bool)
-    for dv, du in ((0, 1), (1, 0)):
-        lb, zb = pad_l[1 + dv:1 + dv + h, 1 + du:1 + du + w], pad_z[1 + dv:1 + dv + h, 1 + du:1 + du + w]
-        differ = (labels > 0) & (lb > 0) & (labels != lb)
+    for axis in (0, 1):                      # both pixels of every 4-neighbour pair across such a step
+        la, lb = neighbour_pairs(labels, axis)
+        za, zb = neighbour_pairs(logz, axis)
         with np.errstate(invalid="ignore"):
-            gap = np.abs(logz - zb) > LEVEL_GAP_SIGMAS * np.hypot(sig[labels], sig[lb])
-        jump = differ & gap                  # between pixel p and p + (dv, du): both are on the edge
-        edge |= jump
-        edge[dv:, du:] |= jump[:h - dv, :w - du]
+            gap = np.abs(za - zb) > LEVEL_GAP_SIGMAS * np.hypot(sig[la], sig[lb])
+        edge |= mark_pairs((la > 0) & (lb > 0) & (la != lb) & gap, axis, labels.shape)
     if not edge.any():
         return band
     return (ndimage.distance_transform_edt(~edge) <= half_width_px) & (labels > 0)
