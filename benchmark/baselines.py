@@ -30,7 +30,7 @@ from em3d_core.camera import Camera
 from em3d_core.metrics import Recon, Truth
 
 METHODS = ("flat_true_level", "flat_cue_level", "dh_raw", "dh_completed", "sfp_only", "em3d_paper",
-           "em3d_improved")
+           "em3d_paper_text", "em3d_improved")
 #: the trivial baselines: a flat plane carries no shape
 FLAT_METHODS = ("flat_true_level", "flat_cue_level")
 #: the oracle whose relief error a method must beat to have recovered shape (``shape.beats_flat``)
@@ -119,9 +119,10 @@ def run_methods(raw: np.ndarray, camera: Camera, *, methods: tuple[str, ...] | N
                 ) -> dict[str, MethodOutput]:
     """Reconstruct ``raw`` with every method of :data:`METHODS` (or those named).
 
-    The DH-only and SfP-only baselines are read off the paper-method result (same depth cue, same
-    segmentation and completion, the same integrator), so they differ from EM3D only by the stages
-    they leave out.
+    The DH-only and SfP-only baselines are read off the "paper-text" result (the paper's text alone:
+    same depth cue, same segmentation and completion, the same integrator), so they differ from that
+    EM3D only by the stages they leave out. "em3d_paper" is the paper's method as its authors'
+    released script runs it (method "paper"), "em3d_paper_text" the text alone.
     """
     from em3d_core.disambiguation import depth_normals
     from em3d_core.reconstruct import integrate_paper, reconstruct
@@ -130,11 +131,11 @@ def run_methods(raw: np.ndarray, camera: Camera, *, methods: tuple[str, ...] | N
     wanted = tuple(m for m in (methods or METHODS) if m != SHAPE_REFERENCE)   # (the runner has the truth)
     out: dict[str, MethodOutput] = {}
     t0 = time.perf_counter()
-    paper = reconstruct(raw, camera, method="paper")
+    paper = reconstruct(raw, camera, method="paper-text")
     t_paper = time.perf_counter() - t0
     tim = paper.timings_s
     if paper.binning != 1:
-        raise ValueError(f"the paper method's grid has binning {paper.binning}; the baselines expect 1")
+        raise ValueError(f"the paper-text method's grid has binning {paper.binning}; the baselines expect 1")
     shape = paper.depth.shape
     x, y = camera.pixel_rays()
     rays = np.stack([x, y, np.ones_like(x)], axis=-1)
@@ -165,8 +166,13 @@ def run_methods(raw: np.ndarray, camera: Camera, *, methods: tuple[str, ...] | N
         z = integrate_paper(n_raw, completed, paper.labels, solvable, camera, 1)
         out["sfp_only"] = MethodOutput(Recon(z=z, normals=n_raw), tim.get("polarimetry", 0.0)
                                        + time.perf_counter() - t1, {})
+    if "em3d_paper_text" in wanted:
+        out["em3d_paper_text"] = MethodOutput(_recon_of(paper), t_paper, _info(paper, t_paper))
     if "em3d_paper" in wanted:
-        out["em3d_paper"] = MethodOutput(_recon_of(paper), t_paper, _info(paper, t_paper))
+        t1 = time.perf_counter()
+        script = reconstruct(raw, camera, method="paper")
+        t_script = time.perf_counter() - t1
+        out["em3d_paper"] = MethodOutput(_recon_of(script), t_script, _info(script, t_script))
     if "em3d_improved" in wanted:
         from em3d_core.errors import InputError
 

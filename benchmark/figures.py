@@ -18,7 +18,7 @@ from em3d_core.metrics import Recon, Truth, _angles_deg, as_float, resample_trut
 
 METHOD_LABELS = {"flat_true_level": "flat, true level (oracle)", "flat_cue_level": "flat, cue level",
                  "dh_raw": "DH-PSF only (raw)", "dh_completed": "DH-PSF only (completed)",
-                 "sfp_only": "SfP only (n=1.5)", "em3d_paper": "EM3D (paper)", "em3d_improved": "EM3D (improved)"}
+                 "sfp_only": "SfP only (n=1.5)", "em3d_paper": "EM3D (paper, authors' script)", "em3d_paper_text": "EM3D (paper text)", "em3d_improved": "EM3D (improved)"}
 DPI = 80
 
 

@@ -125,6 +125,7 @@ GATED_METRICS: dict[str, dict[str, tuple[str, float, float]]] = {
                    "shape.normal_error_median_deg": ("max", 0.25, 1.0)},
     "dh_completed": {"depth.normalized_error": ("max", 0.5, 0.0005)},
 }
+GATED_METRICS["em3d_paper_text"] = GATED_METRICS["em3d_paper"]
 GATED_GROUP_METRICS: dict[str, tuple[str, float, float]] = {
     "n_s_spread": ("max", 0.5, 0.005), "separation_min": ("min", 0.5, 0.0), "order_correct": ("min", 0.0, 0.0),
 }
@@ -134,7 +135,7 @@ GATED_SUITE_METRICS: dict[str, tuple[float, float]] = {
     "depth.normalized_error": (0.25, 0.0005), "shape.relief_error_mm": (0.25, 0.1),
     "shape.normal_error_median_deg": (0.15, 1.0),
 }
-GATED_SUITE_METHODS = ("em3d_paper", "em3d_improved")
+GATED_SUITE_METHODS = ("em3d_paper", "em3d_paper_text", "em3d_improved")
 #: an azimuth the method claims resolved must be right on at least this share of its pixels
 AZIMUTH_CLAIM_MIN_ACCURACY = 0.9
 

@@ -355,13 +355,58 @@ class MaterialSettings:
         _positive(self, where, "material_tolerance")
 
 
+@dataclass(frozen=True)
+class PaperScriptSettings:
+    """The paper method's steps where the paper is silent, as the authors' released script does them
+    (github THUMetaOptics/EM3D, ``EM3D_experiment.m``; :mod:`em3d_core.script_cepstrum`,
+    docs/design.md "The paper method"). Method "paper-text" ignores this table."""
+
+    raw_median_px: int = 5               # median filter of the raw frame before the cue's windows (0 = off)
+    cepstrum_window_px: int = 400        # sub-image size (frame px); shrunk to the frame's shorter side
+    cepstrum_stride_px: int = 100        # step between sub-images (frame px)
+    ring_min: float = 0.7                # cepstrum ring, x the calibration's lobe separation
+    ring_max: float = 1.3
+    cepstrum_sigma_px: float = 2.0       # Gaussian smoothing of the masked |cepstrum|
+    spot_radius_px: int = 2              # half size of the square cleared around / averaged over a spot
+    noise_factor: float = 1.5            # floor subtracted before the centroids, x the mean of the rest
+    third_peak_ratio: float = 0.44       # void where the third spot > this x (1 + second spot)
+    trim_deg: tuple[float, ...] = (12.0, 8.0)       # outlier removal around the mean angle, in turn
+    fill_cells: tuple[int, int] = (45, 6)           # moving-mean fill widths: along columns, then rows
+    smooth_sigma_cells: tuple[float, float] = (4.7, 1.3)   # Gaussian of the filled angle map (rows, cols)
+    dolp_dark_offset: float = 0.01       # subtracted from the DoLP ("dark noise")
+    ns_start: float = 1.0                # the index search's first value
+    ns_steps: tuple[float, ...] = (0.1, 0.01, 0.001)       # its step sizes, coarse to fine
+    ns_step_counts: tuple[int, ...] = (10, 20, 20)         # at most this many steps of each
+
+    def validate(self, where: str) -> None:
+        _nonneg(self, where, "raw_median_px", "cepstrum_sigma_px", "dolp_dark_offset", "noise_factor")
+        _positive(self, where, "cepstrum_window_px", "cepstrum_stride_px", "ring_min", "ring_max", "spot_radius_px",
+                  "third_peak_ratio", "ns_start")
+        if self.cepstrum_window_px % 2 or self.cepstrum_window_px < 16:
+            raise InputError(f"must be even and at least 16, got {self.cepstrum_window_px}",
+                             field=f"{where}.cepstrum_window_px")
+        if not self.ring_min < self.ring_max:
+            raise InputError(f"must be below ring_max ({self.ring_max}), got {self.ring_min}", field=f"{where}.ring_min")
+        if len(self.ns_steps) != len(self.ns_step_counts) or not self.ns_steps:
+            raise InputError(f"must have as many entries as ns_steps ({len(self.ns_steps)}), got "
+                             f"{len(self.ns_step_counts)}", field=f"{where}.ns_step_counts")
+        for name in ("trim_deg", "fill_cells", "smooth_sigma_cells", "ns_steps", "ns_step_counts"):
+            if any(not v > 0 for v in getattr(self, name)):
+                raise InputError(f"must be positive, got {list(getattr(self, name))}", field=f"{where}.{name}")
+
+
 #: the stage tables of ``[reconstruction]``, in pipeline order
 RECONSTRUCTION_STAGES: dict[str, type] = {
     "polarimetry": PolarimetrySettings, "cue": CueSettings, "segmentation": SegmentationSettings,
     "completion": CompletionSettings, "azimuth": AzimuthSettings, "surface_index": SurfaceIndexSettings,
-    "integration": IntegrationSettings, "material": MaterialSettings}
+    "integration": IntegrationSettings, "material": MaterialSettings, "paper": PaperScriptSettings}
 #: which stage table holds each setting (for camera files written before the grouping)
 _STAGE_OF = {f.name: stage for stage, cls in RECONSTRUCTION_STAGES.items() for f in dataclasses.fields(cls)}
+
+
+#: the reconstruction methods: the paper's as its authors' released script runs it, the paper's as its
+#: text alone describes it, and this package's improved one
+METHODS = ("paper", "paper-text", "improved")
 
 
 @dataclass(frozen=True)
@@ -369,7 +414,7 @@ class Reconstruction:
     """Settings of the multi-stage fusion (``em3d_core.reconstruct``), one table per stage
     (``[reconstruction.cue]`` and so on); defaults follow the paper where it gives them."""
 
-    method: str = "improved"             # "paper" (faithful) or "improved"
+    method: str = "improved"             # "paper" (the authors' script), "paper-text" or "improved"
     polarimetry: PolarimetrySettings = field(default_factory=PolarimetrySettings)
     cue: CueSettings = field(default_factory=CueSettings)
     segmentation: SegmentationSettings = field(default_factory=SegmentationSettings)
@@ -378,10 +423,12 @@ class Reconstruction:
     surface_index: SurfaceIndexSettings = field(default_factory=SurfaceIndexSettings)
     integration: IntegrationSettings = field(default_factory=IntegrationSettings)
     material: MaterialSettings = field(default_factory=MaterialSettings)
+    paper: PaperScriptSettings = field(default_factory=PaperScriptSettings)
 
     def validate(self, where: str) -> None:
-        if self.method not in ("paper", "improved"):
-            raise InputError(f"must be 'paper' or 'improved', got {self.method!r}", field=f"{where}.method")
+        if self.method not in METHODS:
+            raise InputError(f"must be one of {', '.join(map(repr, METHODS))}, got {self.method!r}",
+                             field=f"{where}.method")
         for stage in RECONSTRUCTION_STAGES:
             getattr(self, stage).validate(f"{where}.{stage}")
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["fill_voids", "masked_gaussian", "complete_depth", "reject_outliers", "reject_far_from_median",
+__all__ = ["trim_around_mean", "moving_mean_fill", "fill_voids", "masked_gaussian", "complete_depth", "reject_outliers", "reject_far_from_median",
            "median_inplace"]
 
 
@@ -189,3 +189,36 @@ def complete_depth(values: np.ndarray, region: np.ndarray, *, sigma: float = 1.0
         mean_w = float(np.mean(weights[measured])) if measured.any() else 1.0
         weights = np.where(measured, weights, mean_w)
     return masked_gaussian(filled, region, sigma, weights)
+
+
+def trim_around_mean(values: np.ndarray, limits: tuple[float, ...]) -> np.ndarray:
+    """``values`` with, for each limit in turn, the entries farther than it from the mean of those left
+    set to NaN (the authors' released script: 12 then 8 degrees around the mean lobe angle). NaN stays
+    NaN; where none is left the result is all NaN."""
+    out = np.array(values, dtype=np.float64)
+    for lim in limits:
+        ok = np.isfinite(out)
+        if not ok.any():
+            break
+        mean = float(out[ok].mean())
+        out[ok & (np.abs(out - mean) > lim)] = np.nan
+    return out
+
+
+def moving_mean_fill(values: np.ndarray, width: int, *, axis: int = 0) -> np.ndarray:
+    """NaN entries of ``values`` replaced by the mean of the finite entries within a moving window of
+    ``width`` along ``axis`` (MATLAB's ``fillmissing(A, 'movmean', width)``: the window is centred, for
+    an even ``width`` it reaches ``width / 2`` back and ``width / 2 - 1`` ahead, and it is cut at the
+    ends); entries whose window holds no finite value stay NaN; finite entries are kept."""
+    a = np.moveaxis(np.array(values, dtype=np.float64), axis, 0)
+    n = a.shape[0]
+    ok = np.isfinite(a)
+    csum = np.concatenate([np.zeros((1,) + a.shape[1:]), np.cumsum(np.where(ok, a, 0.0), axis=0)])
+    ccnt = np.concatenate([np.zeros((1,) + a.shape[1:]), np.cumsum(ok, axis=0)])
+    back, ahead = (width // 2, width // 2 - 1) if width % 2 == 0 else ((width - 1) // 2, (width - 1) // 2)
+    i = np.arange(n)
+    lo, hi = np.clip(i - back, 0, n), np.clip(i + ahead + 1, 0, n)
+    tot, cnt = csum[hi] - csum[lo], ccnt[hi] - ccnt[lo]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(cnt > 0, tot / np.maximum(cnt, 1), np.nan)
+    return np.moveaxis(np.where(ok, a, mean), 0, axis)

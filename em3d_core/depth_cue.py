@@ -50,7 +50,8 @@ class DepthCue:
     threshold : the confidence threshold applied.
     pooled : whether each window's power spectrum was averaged with its neighbours' before the
         cepstrum (:func:`em3d_core.cepstrum.pool_neighbours`).
-    estimator : "cepstrum" (this module) or "likelihood" (:mod:`em3d_core.likelihood_cue`).
+    estimator : "cepstrum" (this module), "likelihood" (:mod:`em3d_core.likelihood_cue`) or "script" (the
+        paper method's, :func:`em3d_core.reconstruct.cue.script_cue`).
     sigma_m : (gv, gu) standard deviation of raw_depth_m (m), from the likelihood's curvature; None
         for the cepstrum, which has none.
     llr : (gv, gu) log-likelihood ratio of "DH signal" against "no DH signal" (the null test); None

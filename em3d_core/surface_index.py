@@ -41,7 +41,7 @@ from em3d_core.completion import median_inplace
 from em3d_core.integration import PoissonSystem, log_depth_gradients_of
 from em3d_core.sfp import normals_from_angles, zenith_from_dolp_diffuse
 
-__all__ = ["fit_surface_index", "index_sensitivity", "fit_index_by_relief", "relief_misfit", "ReliefFit",
+__all__ = ["descend_index", "fit_surface_index", "index_sensitivity", "fit_index_by_relief", "relief_misfit", "ReliefFit",
            "fit_relief_index", "window_average_matrix", "window_correlation", "stokes_noise_sigma",
            "debias_dolp", "polarization_relief"]
 
@@ -472,3 +472,24 @@ def polarization_relief(dolp: np.ndarray, phi: np.ndarray, mask: np.ndarray, x: 
             return memo[key]
         return relief
     return make
+
+
+def descend_index(cost, start: float, steps: tuple[float, ...], counts: tuple[int, ...]) -> float:
+    """The authors' released script's index search: from ``start``, step up by ``steps[0]`` while
+    ``cost`` does not rise (at most ``counts[0]`` evaluations); where it rises, step back to the last
+    value; then, from one step below that, the same with the next, finer step; the last stage's value is
+    the result. ``cost``: a function of the index. A greedy descent, not a grid minimum: it stops at the
+    first rise of the cost."""
+    n = float(start)
+    for s, (step, count) in enumerate(zip(steps, counts)):
+        prev = None
+        for _ in range(int(count)):
+            c = float(cost(n))
+            if prev is not None and c > prev:
+                n -= step
+                break
+            prev = c
+            n += step
+        if s < len(steps) - 1:
+            n -= step
+    return round(n, 6)

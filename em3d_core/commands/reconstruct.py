@@ -41,9 +41,10 @@ def _read_mask(path: Path) -> "np.ndarray":
 @click.option("--mask", "mask_path", type=click.Path(path_type=Path), default=None,
               help="Optional segmentation (PNG, frame size): non-zero = object; distinct values or "
                    "separate components = separate objects.")
-@click.option("--method", type=click.Choice(["paper", "improved"]), default=None,
-              help="'paper' (faithful to Supplementary Section 5) or 'improved'; default: the camera "
-                   "file's reconstruction.method.")
+@click.option("--method", type=click.Choice(["paper", "paper-text", "improved"]), default=None,
+              help="'paper' (the paper's method as its authors' released script runs it), 'paper-text' "
+                   "(Supplementary Section 5 alone) or 'improved'; default: the camera file's "
+                   "reconstruction.method.")
 @click.option("--force", is_flag=True, help="Replace existing outputs in --out.")
 @click.option("--no-figures", is_flag=True, help="Skip the stage figures.")
 @click.option("--progress/--no-progress", default=True, show_default=True,
@@ -56,7 +57,7 @@ def reconstruct(raw: Path, camera_path: Path, out_dir: Path, mask_path: Path | N
     (N.X, N.Y, N.Z, camera frame, toward the camera), OUT/result.json (per segment n_s, material,
     pixels; DCD; raw-depth coverage; seconds per stage; settings), OUT/pointcloud.ply (camera frame,
     metres) and the stage figures OUT/figures/*.png (like the paper's Fig. S12). The maps are on the
-    working grid: full resolution for 'paper', 2x2 superpixels for 'improved'.
+    working grid: full resolution for 'paper-text', 2x2 superpixels for 'paper' and 'improved'.
     """
     import numpy as np
 

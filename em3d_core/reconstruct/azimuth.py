@@ -1,7 +1,8 @@
 """Stage 5, disambiguation: the azimuth of every pixel of the segments with a completed depth, chosen
 between the AoLP's two candidates (and, improved, between the diffuse and the specular family).
 
-"paper": per pixel against the gradient of the completed depth (Eq. S21).
+"paper", "paper-text": per pixel against the gradient of the completed depth (Eq. S21; for "paper" the
+completed depth is that of the script's completed angle map, whose gradient the script uses).
 
 "improved": first against the smoothed in-plane reference of the depth, relaxed into a spatially
 consistent field weighted by the DoLP's reliability (:func:`depth_reference`, :func:`relax_segment`,

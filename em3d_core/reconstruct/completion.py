@@ -2,6 +2,10 @@
 smoothing on the cue's cell grid (:func:`em3d_core.completion.complete_depth`), interpolated to the
 working grid.
 
+"paper" (as the authors' released script does it, :func:`script_complete_segments`): on each segment's
+cells the lobe angles, not depths, are completed: outlier removal around their mean, a moving-mean fill
+along columns then rows, an anisotropic Gaussian; the completed angles then become depth.
+
 "improved" first keeps only the windows lying wholly on the segment (where it has any) and drops
 isolated outliers and windows far from the segment's median (:mod:`em3d_core.completion`).
 """
@@ -12,14 +16,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from em3d_core.camera import Reconstruction
-from em3d_core.completion import complete_depth, reject_far_from_median, reject_outliers
+from em3d_core.camera import Calibration, PaperScriptSettings, Reconstruction, depth_from_angle
+from em3d_core.completion import complete_depth, moving_mean_fill, reject_far_from_median, reject_outliers, trim_around_mean
 from em3d_core.depth_cue import DepthCue
 from em3d_core.reconstruct.grid import fill_box, inside_cells
 from em3d_core.reconstruct.segmentation import Segmentation
 from em3d_core.runtime import map_parallel
 
-__all__ = ["Completion", "complete_segments"]
+__all__ = ["Completion", "ScriptCells", "complete_segments", "script_complete_segments"]
 
 
 @dataclass
@@ -30,6 +34,20 @@ class Completion:
 
     depth: np.ndarray
     windows: dict[int, int]
+    cells: dict[int, "ScriptCells"] | None = None      # method "paper": each segment's cue-cell maps
+
+
+@dataclass
+class ScriptCells:
+    """One segment's cue-cell maps of the script's completion (gv, gu), angles in the script's convention
+    (degrees, :mod:`em3d_core.script_cepstrum`): ``trimmed_deg`` (the windows kept by the outlier
+    removal, NaN elsewhere: the script's ``anglec``), ``completed_deg`` (``anglecf``), ``depth_m``
+    (the completed depth) and ``confident`` (the cells of ``trimmed_deg``: the script's ``CM``)."""
+
+    trimmed_deg: np.ndarray
+    completed_deg: np.ndarray
+    depth_m: np.ndarray
+    confident: np.ndarray
 
 
 def complete_segments(seg: Segmentation, cue: DepthCue, rv: np.ndarray, ru: np.ndarray, b: int,
@@ -79,3 +97,46 @@ def _complete_one(k: int, completed: np.ndarray, labels: np.ndarray, region_cell
     _, (iy, ix) = ndimage.distance_transform_edt(~ok, return_indices=True)
     fill_box(completed, seg, filled[iy, ix], rv, ru)
     return n
+
+
+def script_complete_segments(seg: Segmentation, cue: DepthCue, rv: np.ndarray, ru: np.ndarray, cal: Calibration,
+                             ps: PaperScriptSettings) -> Completion:
+    """Stage 4 as the authors' released script does it, per segment: on the segment's cue cells the
+    passing windows' angles (the script's convention, degrees), :func:`~em3d_core.completion.
+    trim_around_mean` by ``ps.trim_deg`` in turn, :func:`~em3d_core.completion.moving_mean_fill` of
+    ``ps.fill_cells[0]`` cells along columns and then ``ps.fill_cells[1]`` along rows (``fillmissing``
+    with ``movmean``), cells still void set to the mean of the kept ones (the script has none left on
+    its single object), a Gaussian of ``ps.smooth_sigma_cells`` (rows, cols; ``imgaussfilt``: a kernel
+    of ``2 ceil(2 sigma) + 1`` taps, edges replicated), and the calibration's depth of the completed
+    angle, interpolated to the working grid as in :func:`complete_segments`.
+
+    The script treats one object and its whole crop; on a frame of several segments each segment is
+    that object. The completed angle map of the script is the completed depth's through a monotonic
+    map, so its gradient's direction (the script's azimuth reference) is the completed depth's."""
+    from em3d_core.script_cepstrum import from_package_angle_rad, to_package_angle_rad
+
+    labels = seg.labels
+    completed = np.full(labels.shape, np.nan)
+    script_deg = from_package_angle_rad(cue.angle_rad)
+    counts: dict[int, int] = {}
+    cells: dict[int, ScriptCells] = {}
+    for k in range(1, seg.count + 1):
+        region = seg.regions[k - 1]
+        vals = np.where(region & cue.valid, script_deg, np.nan)
+        trimmed = trim_around_mean(vals, ps.trim_deg)
+        n = int(np.isfinite(trimmed).sum())
+        counts[k] = n
+        if n == 0:
+            continue
+        filled = moving_mean_fill(trimmed, ps.fill_cells[0], axis=0)
+        filled = moving_mean_fill(filled, ps.fill_cells[1], axis=1)
+        filled = np.where(np.isfinite(filled), filled, np.nanmean(trimmed))
+        smooth = ndimage.gaussian_filter(filled, ps.smooth_sigma_cells, mode="nearest", truncate=2.0)
+        depth_cells = depth_from_angle(to_package_angle_rad(smooth), cal)
+        cells[k] = ScriptCells(trimmed, smooth, depth_cells, np.isfinite(trimmed))
+        ok = np.isfinite(depth_cells)
+        if not ok.any():
+            continue
+        _, (iy, ix) = ndimage.distance_transform_edt(~ok, return_indices=True)
+        fill_box(completed, labels == k, depth_cells[iy, ix], rv, ru)
+    return Completion(completed, counts, cells)

@@ -10,14 +10,17 @@ import time
 
 import numpy as np
 
-from em3d_core.camera import Camera, Reconstruction
+from scipy import ndimage
+
+from em3d_core.camera import Camera, Reconstruction, depth_from_angle
 from em3d_core.completion import reject_far_from_median, reject_outliers, rescue_agreeing
-from em3d_core.depth_cue import DepthCue, diffraction_depth, s0_sliding_sum
+from em3d_core.depth_cue import DepthCue, diffraction_depth, s0_sliding_sum, texture_snr_grid, window_starts
+from em3d_core.script_cepstrum import script_angles_deg, to_package_angle_rad
 from em3d_core.polarimetry import dark_level
 from em3d_core.reconstruct.grid import inside_cells
 
 __all__ = ["RESCUE_AGREE_REL", "RESCUE_BELOW_SHARE", "cue_branch", "prior_windows", "prior_weights",
-           "relative_precision", "rescue_sparse_segments"]
+           "relative_precision", "rescue_sparse_segments", "script_cue"]
 
 
 def cue_branch(raw: np.ndarray, camera: Camera, *, pooled: bool, share=None, likelihood: bool = False
@@ -49,6 +52,47 @@ def cue_branch(raw: np.ndarray, camera: Camera, *, pooled: bool, share=None, lik
     # improved: a second cue from pooled spectra (fewer voids, less noise) sets each segment's level
     cue_level = diffraction_depth(s0_sum, camera, counts_8bit=eight_bit, pool=True, share=share) if pooled else None
     return cue, cue_level, time.perf_counter() - t0
+
+
+def script_cue(raw: np.ndarray, camera: Camera) -> DepthCue:
+    """The paper method's depth cue as the authors' released script computes it
+    (:mod:`em3d_core.script_cepstrum`; settings ``camera.reconstruction.paper``): sub-images of the
+    median-filtered raw frame (``medfilt2``: zeros beyond the edges), each read by the two-spot rule.
+
+    The sub-image is ``cepstrum_window_px`` (the script's 400 px on a 2000 x 1600 crop), shrunk to the
+    frame's shorter side (even) where the frame is smaller: a benchmark window cut from a sensor frame
+    keeps one sub-image rather than none. ``confidence`` is ``1 - third / (1 + second)`` against the
+    threshold ``1 - third_peak_ratio``, so that ``valid`` is the script's test; ``angle_rad`` is in
+    this package's convention (the script's angle is :func:`~em3d_core.script_cepstrum.
+    from_package_angle_rad` of it) and the depth is the camera's calibration of it.
+    """
+    if camera.calibration is None:
+        raise ValueError("the camera has no [calibration]; run `em3d psf` or use a calibrated camera file")
+    ps, cal, sensor = camera.reconstruction.paper, camera.calibration, camera.sensor
+    img = np.asarray(raw, dtype=np.float32)
+    if ps.raw_median_px > 1:
+        img = ndimage.median_filter(img, ps.raw_median_px, mode="constant", cval=0.0)
+    win = min(int(ps.cepstrum_window_px), 2 * (min(img.shape) // 2))
+    sv = window_starts(img.shape[0], win, ps.cepstrum_stride_px)
+    su = window_starts(img.shape[1], win, ps.cepstrum_stride_px)
+    sep = cal.lobe_separation_px
+    spots = script_angles_deg(img, sv, su, win, ring_min_px=ps.ring_min * sep, ring_max_px=ps.ring_max * sep,
+                              sigma_px=ps.cepstrum_sigma_px, spot_radius_px=ps.spot_radius_px,
+                              noise_factor=ps.noise_factor, third_peak_ratio=ps.third_peak_ratio)
+    shape = (sv.size, su.size)
+    ang = to_package_angle_rad(spots.angle_deg).reshape(shape)
+    raw_depth = depth_from_angle(ang, cal)
+    conf = (1.0 - spots.third / (1.0 + spots.second)).reshape(shape) if spots.valid.size else np.zeros(shape)
+    valid = spots.valid.reshape(shape) & np.isfinite(raw_depth)
+    gain = sensor.gain_e_per_count * (sensor.max_count / 255.0 if raw.dtype == np.uint8 and sensor.bit_depth > 8 else 1.0)
+    snr = (texture_snr_grid(img, sv, su, win, gain_e_per_count=gain, read_noise_e=sensor.read_noise_e)
+           if sv.size and su.size else np.zeros(shape))
+    sep_px = np.hypot(spots.du_px, spots.dv_px).reshape(shape) / 2.0      # the two spots are +d and -d
+    centre = (win - 1) / 2
+    return DepthCue(depth_m=np.where(valid, raw_depth, np.nan), raw_depth_m=raw_depth, confidence=conf,
+                    texture_snr=snr, angle_rad=ang, separation_px=sep_px, centres_v=sv + centre,
+                    centres_u=su + centre, window_px=win, stride_px=int(ps.cepstrum_stride_px),
+                    threshold=1.0 - float(ps.third_peak_ratio), estimator="script")
 
 
 #: improved cue rescue (:func:`rescue_sparse_segments`): agreeing windows differ by at most this

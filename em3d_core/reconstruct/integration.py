@@ -1,6 +1,8 @@
 """Stage 7, integration: the normals integrated into depth, levelled by the completed depth.
 
-"paper": Frankot-Chellappa of the orthographic slopes per segment, then Eq. S23 (:func:`integrate_paper`).
+"paper", "paper-text": Frankot-Chellappa of the orthographic slopes per segment, then Eq. S23
+(:func:`integrate_paper`; "paper" levels at the completed depth's mean over the confident cue cells, as
+the authors' released script does).
 "improved": weighted least squares of the perspective log-depth gradients with the completed depth as a
 weak prior (``prior_weight``: it sets the level, the normals the shape; grazing normals down-weighted,
 :func:`grazing_weights`), on a coarser solve grid (at most :data:`INTEGRATION_MAX_CELLS` unknowns, sparse
@@ -34,7 +36,7 @@ def grazing_weights(cos_theta: np.ndarray) -> np.ndarray:
 
 
 def integrate_paper(normals: np.ndarray, completed: np.ndarray, labels: np.ndarray, solvable: np.ndarray,
-                    camera: Camera, b: int) -> np.ndarray:
+                    camera: Camera, b: int, levels: dict[int, float] | None = None) -> np.ndarray:
     """The paper's final stage: Frankot-Chellappa per segment and Eq. S23 to absolute depth.
 
     Parameters
@@ -43,6 +45,9 @@ def integrate_paper(normals: np.ndarray, completed: np.ndarray, labels: np.ndarr
     completed : (H, W) completed absolute depth (m) on the same grid.
     labels : (H, W) int segment labels (0 = none); solvable : (H, W) bool pixels to integrate.
     camera : the camera file; b : int, working-grid binning (sensor pixels per grid pixel).
+    levels : per segment label, the absolute level AVA (m) to use instead of the completed depth's mean
+        over the segment (method "paper": the completed depth's mean over the confident cue cells, as
+        the authors' released script levels it).
 
     Returns
     -------
@@ -64,7 +69,7 @@ def integrate_paper(normals: np.ndarray, completed: np.ndarray, labels: np.ndarr
         inside = seg[sl]
         z_r = frankot_chellappa(np.where(inside, p * pwc, 0.0), np.where(inside, q * pwc, 0.0))
         avr = float(np.mean(z_r[inside]))
-        ava = float(np.mean(completed[sl][inside]))
+        ava = float(levels[k]) if levels and k in levels else float(np.mean(completed[sl][inside]))
         z_a = (z_r - avr) * ava * pfov / pwc + ava                            # Eq. S23
         depth[sl] = np.where(inside, z_a, depth[sl])
     return depth

@@ -6,12 +6,15 @@ package with one entry that takes arrays and small dataclasses and returns a dat
 
 1. ``polarimetry``    :func:`~.polarimetry.polarization_branch` -- Stokes, DoLP, AoLP, signal, raw
    zenith, and the cue-independent part of stage 3 (DoLP continuity test, watershed edge map).
-2. ``depth_cue``      :func:`~.cue.cue_branch` -- the cepstrum depth cue (and, optionally, the pooled cue).
+2. ``depth_cue``      :func:`~.cue.cue_branch` -- the cepstrum depth cue (and, optionally, the pooled cue);
+   "paper": :func:`~.cue.script_cue`, the authors' released script's.
 3. ``continuity``     :func:`~.segmentation.segment_frame` -- GDOLP/DCD verdict, segments; improved:
    :func:`~.cue.rescue_sparse_segments` in texture-starved segments.
-4. ``completion``     :func:`~.completion.complete_segments` -- each segment's completed depth.
+4. ``completion``     :func:`~.completion.complete_segments` -- each segment's completed depth ("paper":
+   :func:`~.completion.script_complete_segments`, the script's completion of the lobe angles).
 5. ``disambiguation`` :func:`~.azimuth.paper_azimuth` (Eq. S21) or :func:`~.azimuth.improved_azimuth`.
-6. ``surface_index``  :func:`~.surface_index.paper_surface_index` (Eq. S22) or
+6. ``surface_index``  :func:`~.surface_index.script_surface_index` ("paper", Eq. S22 as the script solves
+   it), :func:`~.surface_index.paper_surface_index` ("paper-text", Eq. S22) or
    :func:`~.surface_index.improved_surface_index` (the relief test) -- n_s per segment and the normals.
 7. ``integration``    :func:`~.integration.integrate_paper` (Frankot-Chellappa + Eq. S23) or
    :func:`~.integration.integrate_improved` (+ :func:`~.integration.relevel`; with the likelihood cue
@@ -24,8 +27,14 @@ shows both. Where the methods do different things the driver calls different sta
 5 and 7); where they differ in options of one algorithm (the superpixel polarimetry, the cue's outlier
 rejection, the relief fit against Eq. S22) the stage function takes ``improved``.
 
-Output grid ("working grid"): full resolution for "paper", the superpixel grid (H/2 x W/2) for
-"improved"; :attr:`ReconstructionResult.binning` says which (:mod:`~.grid`).
+Methods: "paper" is the paper's method as its authors' released script runs it (github
+THUMetaOptics/EM3D, ``EM3D_experiment.m``) wherever the paper's text is silent (its constants:
+``[reconstruction.paper]``, :class:`~em3d_core.camera.PaperScriptSettings`); "paper-text" is the paper's
+text alone, as this package read it before the script was; "improved" is this package's method
+(docs/design.md).
+
+Output grid ("working grid"): full resolution for "paper-text", the superpixel grid (H/2 x W/2) for
+"paper" and "improved"; :attr:`ReconstructionResult.binning` says which (:mod:`~.grid`).
 
 Threads (``python -m benchmark.speed.reconstruct``): the schedule is here. The depth cue (stage 2, which
 reads only the raw frame) runs beside the polarimetry and the cue-independent part of stage 3; the
@@ -42,11 +51,11 @@ import time
 
 import numpy as np
 
-from em3d_core.camera import Camera
+from em3d_core.camera import METHODS, Camera
 from em3d_core.errors import InputError
 from em3d_core.reconstruct.azimuth import improved_azimuth, paper_azimuth
-from em3d_core.reconstruct.completion import complete_segments
-from em3d_core.reconstruct.cue import cue_branch, rescue_sparse_segments
+from em3d_core.reconstruct.completion import complete_segments, script_complete_segments
+from em3d_core.reconstruct.cue import cue_branch, rescue_sparse_segments, script_cue
 from em3d_core.reconstruct.grid import cell_coords, cell_fractions, nearest_cells
 from em3d_core.reconstruct.inputs import check_frame
 from em3d_core.reconstruct.integration import integrate_improved, integrate_paper, relevel
@@ -54,7 +63,7 @@ from em3d_core.reconstruct.material import segment_results
 from em3d_core.reconstruct.polarimetry import PolarBranch, polarization_branch
 from em3d_core.reconstruct.result import STAGES, ReconstructionResult
 from em3d_core.reconstruct.segmentation import depth_edge_band, edge_band_half_width, segment_frame
-from em3d_core.reconstruct.surface_index import improved_surface_index, paper_surface_index
+from em3d_core.reconstruct.surface_index import improved_surface_index, paper_surface_index, script_surface_index
 from em3d_core.runtime import SharedWork, map_parallel
 
 __all__ = ["reconstruct"]
@@ -104,7 +113,7 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     mask : (H, W) array_like, optional
         User segmentation at frame (or working-grid) resolution: non-zero = object; several distinct
         values or connected components = several objects.
-    method : {"paper", "improved"}, optional
+    method : {"paper", "paper-text", "improved"}, optional
         Default ``camera.reconstruction.method``.
     progress : bool
         Show a progress bar over the stages (on a terminal).
@@ -120,12 +129,13 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     """
     cfg = camera.reconstruction
     method = method or cfg.method
-    if method not in ("paper", "improved"):
-        raise InputError(f"must be 'paper' or 'improved', got {method!r}", field="--method")
+    if method not in METHODS:
+        raise InputError(f"must be one of {', '.join(map(repr, METHODS))}, got {method!r}", field="--method")
     raw = np.asarray(raw)
     check_frame(raw, camera)
     clock = _StageClock(progress)
     improved = method == "improved"
+    script = method == "paper"
 
     # 1, 2 -------------------------------------------------- polarimetry beside the depth cue
     cue_work: list[SharedWork] = []
@@ -136,8 +146,17 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             work.run()
         return out
 
+    def script_cue_branch():
+        t0 = time.perf_counter()
+        if camera.calibration is None:
+            raise InputError("the camera has no [calibration]; run `em3d psf` or use a calibrated camera file",
+                             field="calibration")
+        out = script_cue(raw, camera)
+        return out, None, time.perf_counter() - t0
+
     pol, (cue, cue_level, t_cue) = map_parallel(lambda branch: branch(), [
         polarimetry_then_cue,
+        script_cue_branch if script else
         lambda: cue_branch(raw, camera, pooled=improved and cfg.cue.cue_level_pooled, share=cue_work.append,
                            likelihood=improved and cfg.cue.estimator == "likelihood")])
     b, shape = pol.binning, pol.dolp.shape
@@ -153,7 +172,10 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     clock.lap("continuity", clock.since_lap() + pol.continuity_s)
 
     # 4 ------------------------------------------------------ completion per segment
-    completion = complete_segments(seg, cue, rv, ru, b, cfg, improved=improved)
+    if script:
+        completion = script_complete_segments(seg, cue, rv, ru, camera.calibration, cfg.paper)
+    else:
+        completion = complete_segments(seg, cue, rv, ru, b, cfg, improved=improved)
     clock.lap("completion")
 
     # 5 ------------------------------------------------------ azimuth
@@ -168,6 +190,9 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
     if improved:
         index = improved_surface_index(azimuth, seg.labels, pol.dolp, pol.aolp, pol.theta_raw, cue, camera, b, cfg,
                                        s0=pol.s0, rv=rv, ru=ru)
+    elif script:
+        index = script_surface_index(azimuth, seg.labels, pol.dolp, pol.theta_raw, cue, completion.cells, camera, b,
+                                     cfg, rays=pol.rays)
     else:
         index = paper_surface_index(azimuth, seg.labels, pol.dolp, pol.theta_raw, cue, camera, b, cfg, rv=rv, ru=ru,
                                     rays=pol.rays)
@@ -182,7 +207,11 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         if cue_level is not None:
             depth = relevel(depth, seg.labels, cue_level, b, cfg)
     elif solvable.any():
-        depth = integrate_paper(index.normals, completion.depth, seg.labels, solvable, camera, b)
+        levels = None
+        if script:      # the completed depth's mean over the confident cells (the script's AVD2)
+            levels = {k: float(np.nanmean(c.depth_m[c.confident])) for k, c in completion.cells.items()
+                      if np.isfinite(c.depth_m[c.confident]).any()}
+        depth = integrate_paper(index.normals, completion.depth, seg.labels, solvable, camera, b, levels)
     if improved and mask is None and camera.calibration is not None:
         # the pixels beside a depth discontinuity whose side the DH blur hides get no depth, not a wrong one
         half = edge_band_half_width(camera.calibration.lobe_separation_px, b)
@@ -201,6 +230,16 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             "raw_depth": cue.depth_m, "raw_confidence": cue.confidence, "gdolp": pol.continuity.gdolp,
             "completed_depth": completion.depth, "theta": index.theta, "phi": index.phi,
             "theta_depth": azimuth.theta_depth, "phi_depth": azimuth.phi_depth, "s0": pol.s0}
+    if script:          # the script's cell maps, in its angle convention (degrees; em3d_core.script_cepstrum)
+        from em3d_core.script_cepstrum import from_package_angle_rad
+        trimmed, completed_deg = np.full(cue.angle_rad.shape, np.nan), np.full(cue.angle_rad.shape, np.nan)
+        for k, c in completion.cells.items():
+            region = seg.regions[k - 1]
+            trimmed[region] = c.trimmed_deg[region]
+            completed_deg[region] = c.completed_deg[region]
+        maps["script_angle_deg"] = np.where(cue.valid, from_package_angle_rad(cue.angle_rad), np.nan)
+        maps["script_angle_trimmed_deg"] = trimmed
+        maps["script_angle_completed_deg"] = completed_deg
     if cue.sigma_m is not None:
         maps["raw_sigma_pct"] = 100 * cue.sigma_m / cue.raw_depth_m
         maps["raw_llr"] = cue.llr

@@ -1,8 +1,11 @@
 """Stage 1, polarimetry (and the cue-independent part of stage 3): Stokes, DoLP, AoLP on the working
 grid, the signal mask, the raw zenith, the DoLP continuity test and the watershed's edge map.
 
-"paper": bilinear demosaicking at full resolution (:func:`em3d_core.polarimetry.polarimetry`), median
-filter of DoLP and AoLP. "improved": the 2 x 2 superpixels (each holds the four polarizer angles: no
+"paper" (as the authors' released script does it): the 2 x 2 superpixels, DoLP and AoLP from the four
+channels as they are (no extinction correction), a ``median_size_px`` median filter of each (``medfilt2``:
+zeros beyond the edges; the AoLP filtered as a number), then ``dolp_dark_offset`` subtracted from the
+DoLP. "paper-text": bilinear demosaicking at full resolution (:func:`em3d_core.polarimetry.polarimetry`),
+median filter of DoLP and AoLP. "improved": the 2 x 2 superpixels (each holds the four polarizer angles: no
 interpolation), Gaussian smoothing of the Stokes components before DoLP/AoLP (less noise bias than
 filtering the DoLP). The numerics live in :mod:`em3d_core.stokes`, :mod:`em3d_core.polarimetry` and
 :mod:`em3d_core.continuity`.
@@ -33,6 +36,19 @@ def polarization(raw: np.ndarray, camera: Camera, method: str, cfg: Reconstructi
     sensor = camera.sensor
     top = 255 if np.asarray(raw).dtype == np.uint8 else sensor.max_count
     if method == "paper":
+        planes = split_mosaic(raw, sensor.mosaic, dtype=np.float32)
+        sat = np.any(planes >= top, axis=0)
+        dark = dark_level(raw, camera)
+        if dark:
+            planes -= np.float32(dark)
+        s = st.stokes_from_intensities(planes)
+        dolp, aolp = st.dolp(s), st.aolp(s)
+        m = cfg.polarimetry.median_size_px
+        if m > 1:
+            dolp, aolp = (ndimage.median_filter(a.astype(np.float32), m, mode="constant", cval=0.0) for a in (dolp, aolp))
+        dolp = dolp.astype(np.float64) - cfg.paper.dolp_dark_offset
+        return s[0].astype(np.float64), dolp, aolp.astype(np.float64), 2, sat
+    if method == "paper-text":
         pol = polarimetry(raw, camera, method="bilinear")
         dolp, aolp = pol.dolp, pol.aolp
         if cfg.polarimetry.median_size_px > 1:
@@ -90,7 +106,7 @@ def polarization_branch(raw: np.ndarray, camera: Camera, method: str, cfg: Recon
     signal = (s0 > cfg.polarimetry.dark_fraction * level) & ~sat & np.isfinite(dolp)
     # the paper method's depth normals need the full-grid coordinates and rays; the improved method's
     # normals build their rays strip by strip
-    x, y, rays = grid_rays(camera, shape, b) if method == "paper" else (None, None, None)
+    x, y, rays = grid_rays(camera, shape, b) if method != "improved" else (None, None, None)
     theta_raw = np.empty(shape)
     zenith_into(theta_raw, dolp, cfg.surface_index.initial_ns)
     t1 = time.perf_counter()

@@ -92,6 +92,15 @@ class ReconstructionResult:
             "raw_depth_coverage": self.coverage,
             "depth_coverage": float(np.mean(np.isfinite(self.depth))),
             "timings_s": self.timings_s,
-            "settings": self.settings,
+            "settings": _tuples_as_lists(self.settings),
         }
 
+
+
+def _tuples_as_lists(x: Any) -> Any:
+    """``x`` with every tuple (a setting such as ``paper.trim_deg``) a list, as JSON holds it."""
+    if isinstance(x, dict):
+        return {k: _tuples_as_lists(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_tuples_as_lists(v) for v in x]
+    return x

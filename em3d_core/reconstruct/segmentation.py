@@ -2,7 +2,7 @@
 cue in :mod:`em3d_core.reconstruct.polarimetry`), then the segments (:mod:`em3d_core.segmentation`) or
 the user's mask.
 
-"paper": cut along the DoLP discontinuities when DCD >= 50. "improved": depth levels of the raw cue
+"paper", "paper-text": cut along the DoLP discontinuities when DCD >= 50. "improved": depth levels of the raw cue
 (clusters of continuous depth; where the DoLP says continuous only steps of 3x ``depth_jump_rel``) seed
 a watershed on DoLP/log-S0 edges; with the likelihood cue's sigmas the levels are the gaps between its
 windows' depths that no noise explains. Segments without any cue window are merged into their

@@ -1,6 +1,8 @@
 """Stage 6, the surface index n_s per segment, and the normals it gives.
 
-"paper": Eq. S22 with the authors' 0.1/0.01/0.001 steps. "improved": the relief test
+"paper": Eq. S22 as the authors' released script solves it (:func:`script_surface_index`: on the cue's cells,
+the summed signed zenith difference, a greedy 0.1/0.01/0.001 descent from 1.0). "paper-text": Eq. S22 per
+pixel with the 0.1/0.01/0.001 grid steps. "improved": the relief test
 (:func:`relief_index`) -- the polarization normals are integrated for trial indices and compared with
 the raw cue depths (values, not their noisy local slopes); without the joint solve, four azimuth
 hypotheses (as chosen, flipped, specular +-90 deg) are tried and replace the stage-5 choice only when
@@ -22,7 +24,7 @@ from scipy import ndimage
 
 from em3d_core.camera import Camera, Reconstruction
 from em3d_core.continuity import block_mean
-from em3d_core.depth_cue import DepthCue
+from em3d_core.depth_cue import DepthCue, window_sums
 from em3d_core.disambiguation import wrap_angle
 from em3d_core.reconstruct.azimuth import RELIEF_DECISIVE, Azimuth
 from em3d_core.reconstruct.cue import relative_precision
@@ -31,12 +33,13 @@ from em3d_core.reconstruct.grid import (bbox, cos_sin32, grid_rays, inside_cells
 from em3d_core.reconstruct.integration import grazing_weights
 from em3d_core.runtime import map_parallel
 from em3d_core.sfp import zenith_from_dolp_diffuse
-from em3d_core.surface_index import (debias_dolp, fit_relief_index, fit_surface_index, index_sensitivity,
+from em3d_core.surface_index import (debias_dolp, descend_index, fit_relief_index, fit_surface_index, index_sensitivity,
                                      polarization_relief, relief_misfit, stokes_noise_sigma, window_average_matrix,
                                      window_correlation)
 
 __all__ = ["HYPOTHESES", "RELIEF_MAX_CELLS", "ReliefFit", "SurfaceIndex", "debiased_dolp", "improved_surface_index",
-           "paper_surface_index", "relief_index", "stokes_noise"]
+           "paper_surface_index", "relief_index", "script_cell_dolp", "script_cell_zeniths", "script_surface_index",
+           "stokes_noise"]
 
 
 @dataclass(frozen=True)
@@ -223,6 +226,67 @@ def paper_surface_index(azimuth: Azimuth, labels: np.ndarray, dolp: np.ndarray, 
         sel = (labels == k) & usable()
         nk = fit_surface_index(dolp[sel], azimuth.theta_depth[sel], ns_min=sc.ns_min, ns_max=sc.ns_max, method="grid")
         ns[k] = nk if np.isfinite(nk) else sc.initial_ns
+    return _with_normals(ns, {}, set(), dict(azimuth.families), azimuth.phi.copy(), labels, dolp, dolp, theta_raw,
+                         camera, b, cfg, rays)
+
+
+def script_cell_zeniths(depth_cells: np.ndarray, stride_px: int, camera: Camera) -> np.ndarray:
+    """Zenith (rad) of the completed depth on the cue's cell grid (gv, gu), as the script takes it: the
+    depth's gradient between neighbouring cells over the cells' footprint on the object
+    (``stride_px`` sensor pixels at the cell's depth), orthographic; 0 along an axis of one cell."""
+    z = np.asarray(depth_cells, dtype=np.float64)
+    grads = [np.gradient(z, axis=a) if z.shape[a] > 1 else np.zeros_like(z) for a in (0, 1)]
+    footprint = stride_px * camera.sensor.pixel_pitch_m * z / camera.optics.image_distance_m
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.arctan(np.hypot(*grads) / footprint)
+
+
+def script_cell_dolp(dolp: np.ndarray, cue: DepthCue, b: int) -> np.ndarray:
+    """The working grid's DoLP averaged over each cue cell's stride x stride tile (gv, gu): the script's
+    ``imresize`` of the DoLP to the cell grid (an area mean where it shrinks). NaN where a tile has none."""
+    side = max(1, int(round(cue.stride_px / b)))
+    h, w = dolp.shape
+    sv = np.clip(np.round((cue.centres_v - (b - 1) / 2) / b - side / 2).astype(int), 0, max(0, h - side))
+    su = np.clip(np.round((cue.centres_u - (b - 1) / 2) / b - side / 2).astype(int), 0, max(0, w - side))
+    ok = np.isfinite(dolp)
+    tot = window_sums(np.where(ok, dolp, 0.0), sv, su, min(side, h), width=min(side, w))
+    cnt = window_sums(ok.astype(np.float64), sv, su, min(side, h), width=min(side, w))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(cnt > 0, tot / cnt, np.nan)
+
+
+def _zeniths(dolp: np.ndarray, n: float) -> np.ndarray:
+    """Diffuse zeniths (rad) of ``dolp`` at index ``n``; at ``n <= 1`` (where the script's search starts)
+    pi/2: every DoLP is above that index's maximum, 0 (the limit of :func:`zenith_from_dolp_diffuse`)."""
+    return np.full(dolp.shape, np.pi / 2) if n <= 1.0 + 1e-12 else zenith_from_dolp_diffuse(dolp, n)
+
+
+def script_surface_index(azimuth: Azimuth, labels: np.ndarray, dolp: np.ndarray, theta_raw: np.ndarray,
+                         cue: DepthCue, cells: dict, camera: Camera, b: int, cfg: Reconstruction, *,
+                         rays: np.ndarray | None = None) -> SurfaceIndex:
+    """Eq. S22 as the authors' released script solves it, per segment: on the cue's cell grid, over the
+    segment's confident cells (``cells``: :class:`~em3d_core.reconstruct.completion.ScriptCells` per
+    label), the index whose diffuse zeniths of the cells' DoLP (:func:`script_cell_dolp`) make the
+    absolute value of the SUMMED signed difference to the completed depth's zeniths
+    (:func:`script_cell_zeniths`) smallest, by :func:`~em3d_core.surface_index.descend_index` from
+    ``paper.ns_start`` with ``paper.ns_steps``; then the normals. A segment without a confident cell
+    keeps ``initial_ns``."""
+    ps, sc = cfg.paper, cfg.surface_index
+    d_cells = script_cell_dolp(dolp, cue, b)
+    ns: dict[int, float] = {}
+    for k in sorted(azimuth.families):
+        c = cells.get(k)
+        if c is None:
+            ns[k] = sc.initial_ns
+            continue
+        theta_d = script_cell_zeniths(c.depth_m, cue.stride_px, camera)
+        sel = c.confident & np.isfinite(theta_d) & np.isfinite(d_cells)
+        if not sel.any():
+            ns[k] = sc.initial_ns
+            continue
+        d, t = np.clip(d_cells[sel], 0.0, 1.0), theta_d[sel]
+        ns[k] = descend_index(lambda n: abs(float(np.sum(_zeniths(d, n) - t))), ps.ns_start, ps.ns_steps,
+                              ps.ns_step_counts)
     return _with_normals(ns, {}, set(), dict(azimuth.families), azimuth.phi.copy(), labels, dolp, dolp, theta_raw,
                          camera, b, cfg, rays)
 

@@ -52,7 +52,8 @@ def test_reconstruction_settings_are_grouped_by_stage():
     text = camera_to_toml(preset_camera("em3d-prototype"))
     data = tomllib.loads(text)["reconstruction"]
     assert {k for k, v in data.items() if isinstance(v, dict)} == {
-        "polarimetry", "cue", "segmentation", "completion", "azimuth", "surface_index", "integration", "material"}
+        "polarimetry", "cue", "segmentation", "completion", "azimuth", "surface_index", "integration", "material",
+        "paper"}
     assert data["cue"]["window_px"] == cfg.cue.window_px == 96 and data["method"] == "improved"
     new = cfg.updated(cue_level_pooled=True, prior_weight=1e-3, method="paper")
     assert new.cue.cue_level_pooled and new.integration.prior_weight == 1e-3 and new.method == "paper"

@@ -31,19 +31,22 @@ def test_unknown_method_is_one_input_error_naming_the_option(plane, method):
     with pytest.raises(InputError) as exc:
         reconstruct(sc["raw"], cam, method=method)
     assert exc.value.field == "--method" and str(exc.value).startswith("--method: ")
-    assert "'paper' or 'improved'" in str(exc.value) and "\n" not in str(exc.value)
+    assert "'paper', 'paper-text', 'improved'" in str(exc.value) and "\n" not in str(exc.value)
     # before the frame is looked at: a frame of the wrong shape still gets the method's error
     with pytest.raises(InputError, match="--method"):
         reconstruct(sc["raw"][:, :-2], cam, method=method)
 
 
-# measured (320 px frame, seed 7): mean |error| / truth paper 0.079 %, improved 0.043 %; 99th
-# percentile 0.29 % / 0.19 %; every working-grid pixel has a depth (one segment)
-@pytest.mark.parametrize("method, mean_bound, p99_bound", [("paper", 0.0025, 0.008), ("improved", 0.0015, 0.006)])
+# measured (320 px frame, seed 7): mean |error| / truth paper-text 0.079 %, improved 0.043 %, paper
+# 0.59 %; 99th percentile 0.29 % / 0.19 % / 1.0 %; every working-grid pixel has a depth (one segment).
+# "paper" (the authors' script) has one 320 px sub-image here: a flat completed depth, so its index
+# search finds no zenith to match and ends at its top (2.11), which flattens the 20 deg plane
+@pytest.mark.parametrize("method, mean_bound, p99_bound", [("paper-text", 0.0025, 0.008), ("improved", 0.0015, 0.006),
+                                                           ("paper", 0.01, 0.015)])
 def test_both_methods_give_the_planes_depth(plane, method, mean_bound, p99_bound):
     cam, sc = plane
     res = reconstruct(sc["raw"], cam, method=method)
-    assert res.method == method and res.binning == (1 if method == "paper" else 2)
+    assert res.method == method and res.binning == (1 if method == "paper-text" else 2)
     truth = sc["z"] if res.binning == 1 else block_mean(sc["z"], 2)
     assert res.depth.shape == truth.shape
     ok = np.isfinite(res.depth)
@@ -63,7 +66,7 @@ def test_both_methods_give_the_planes_depth(plane, method, mean_bound, p99_bound
 
 def test_method_defaults_to_the_cameras(plane):
     cam, sc = plane
-    paper_cam = dataclasses.replace(cam, reconstruction=cam.reconstruction.updated(method="paper"))
+    paper_cam = dataclasses.replace(cam, reconstruction=cam.reconstruction.updated(method="paper-text"))
     res = reconstruct(sc["raw"], paper_cam)
-    assert res.method == "paper" and res.binning == 1
-    np.testing.assert_array_equal(res.depth, reconstruct(sc["raw"], cam, method="paper").depth)
+    assert res.method == "paper-text" and res.binning == 1
+    np.testing.assert_array_equal(res.depth, reconstruct(sc["raw"], cam, method="paper-text").depth)

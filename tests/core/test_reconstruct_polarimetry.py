@@ -97,7 +97,7 @@ def test_paper_full_resolution_gives_the_analytic_dolp_and_aolp(cam):
     # neighbour's value where the AoLP wraps from pi to 0 -- an error of up to 0.5 deg there)
     s = np.stack([0.6 + 0.4 * t, 0.02 + 0.5 * t, 0.02 + 0.1 * t])
     raw = raw_from_stokes(s, cam, peak_counts=PEAK)
-    s0_m, dolp_m, aolp_m, b, sat = polarization(raw, cam, "paper", cam.reconstruction)
+    s0_m, dolp_m, aolp_m, b, sat = polarization(raw, cam, "paper-text", cam.reconstruction)
     assert b == 1 and dolp_m.shape == SHAPE and not sat.any()
     dolp = np.hypot(s[1], s[2]) / s[0]
     aolp = np.mod(0.5 * np.arctan2(s[2], s[1]), np.pi)
@@ -106,6 +106,29 @@ def test_paper_full_resolution_gives_the_analytic_dolp_and_aolp(cam):
     assert np.all(np.abs(dolp_m - dolp)[inner] <= tol_d[inner])
     assert np.all(_angle_error(aolp_m, aolp)[inner] <= tol_a[inner])
     assert np.ptp(dolp[inner]) > 0.4                 # a real variation (DoLP 0.05-0.5), recovered
+
+
+def test_paper_superpixels_give_the_analytic_dolp_less_the_scripts_dark_offset(cam):
+    """Method "paper" (the authors' script): the 2 x 2 superpixels without interpolation, a 5 px median
+    filter of DoLP and AoLP, then ``dolp_dark_offset`` (0.01) off the DoLP: on a field constant per
+    superpixel column and monotonic along u, the analytic DoLP - 0.01 and the analytic AoLP."""
+    h, w = SHAPE
+    col = (np.arange(w) // 2) * 2 / w
+    t = np.broadcast_to(col, SHAPE)
+    s = np.stack([0.6 + 0.4 * t, 0.02 + 0.5 * t, 0.02 + 0.1 * t])
+    raw = raw_from_stokes(s, cam, peak_counts=PEAK)
+    s0_m, dolp_m, aolp_m, b, sat = polarization(raw, cam, "paper", cam.reconstruction)
+    assert b == 2 and dolp_m.shape == (h // 2, w // 2) and not sat.any()
+    # the channels as they are: the polarizers' finite extinction ratio scales the DoLP (no correction)
+    er = cam.sensor.extinction_ratio
+    dolp = (np.hypot(s[1], s[2]) / s[0])[::2, ::2] * (er - 1) / (er + 1)
+    aolp = np.mod(0.5 * np.arctan2(s[2], s[1]), np.pi)[::2, ::2]
+    inner = (slice(3, -3), slice(3, -3))             # beyond the median filter's zero padding
+    assert cam.reconstruction.paper.dolp_dark_offset == 0.01
+    assert np.abs(dolp_m + 0.01 - dolp)[inner].max() < 2e-3
+    assert _angle_error(aolp_m, aolp)[inner].max() < 5e-3
+    # the edge pixels see the script's zero padding (medfilt2): a lower DoLP, never a higher one
+    assert np.all(dolp_m[0, 3:-3] <= dolp_m[3, 3:-3] + 1e-9)
 
 
 def test_signal_mask_leaves_out_dark_and_saturated_pixels(cam):
@@ -120,7 +143,7 @@ def test_signal_mask_leaves_out_dark_and_saturated_pixels(cam):
     top = cam.sensor.max_count
     raw[60:70, 100:120] = top                        # a saturated patch (frame pixels)
     raw[20, 130] = top                               # one saturated pixel
-    for method in ("improved", "paper"):
+    for method in ("improved", "paper-text", "paper"):
         pb = polarization_branch(raw, cam, method, cam.reconstruction, edges=False, pol_vec=False)
         b = pb.binning
         v, u = np.mgrid[:h // b, :w // b] * b + (b - 1) / 2       # frame coordinates of the grid pixels
@@ -137,7 +160,7 @@ def test_signal_mask_leaves_out_dark_and_saturated_pixels(cam):
         assert pb.signal[clear].all(), method
 
 
-@pytest.mark.parametrize("method", ["improved", "paper"])
+@pytest.mark.parametrize("method", ["improved", "paper-text"])
 @pytest.mark.parametrize("initial_ns", [1.5, 1.62])
 def test_raw_zenith_is_eq2_inverted_at_the_initial_index(cam, method, initial_ns):
     """theta_raw is Eq. 2 inverted at ``initial_ns`` of the branch's own DoLP, and for a diffuse field
@@ -145,7 +168,7 @@ def test_raw_zenith_is_eq2_inverted_at_the_initial_index(cam, method, initial_ns
     b = 2 if method == "improved" else 1
     h, w = SHAPE
     # zenith rising along u: per superpixel column for "improved" (its four samples one Stokes vector),
-    # per pixel for "paper" (smooth: bilinear and the median filter keep it)
+    # per pixel for "paper-text" (smooth: bilinear and the median filter keep it)
     col = (np.arange(w) // b) * b + (b - 1) / 2
     theta = np.broadcast_to(np.radians(10 + 60 * col / w), SHAPE)
     s = _stokes(np.ones(SHAPE), dolp_diffuse(theta, initial_ns), np.full(SHAPE, 0.4))
@@ -159,12 +182,12 @@ def test_raw_zenith_is_eq2_inverted_at_the_initial_index(cam, method, initial_ns
     # the DoLP by a few 1e-5: measured largest error 0.11-0.17 deg
     err = np.abs(pb.theta_raw - truth)[inner]
     assert err.max() < np.radians(0.3), np.degrees(err.max())
-    # the branch's other products: the DoLP vector and (paper only) the working grid's rays
+    # the branch's other products: the DoLP vector and (paper-text only) the working grid's rays
     c, s2 = pb.pol_vec
     np.testing.assert_allclose(c, pb.dolp * np.cos(2 * pb.aolp), atol=1e-6)
     np.testing.assert_allclose(s2, pb.dolp * np.sin(2 * pb.aolp), atol=1e-6)
     assert pb.edges is None
-    if method == "paper":
+    if method == "paper-text":
         x, y, rays = grid_rays(cam, pb.dolp.shape, 1)
         np.testing.assert_array_equal(pb.rays, rays)
         np.testing.assert_array_equal(pb.x, x)
@@ -184,7 +207,7 @@ def _disc_scene(step: bool, shape=(320, 320)):
     return _stokes(np.ones(shape), dolp, np.full(shape, 1.1)), disc
 
 
-@pytest.mark.parametrize("method", ["improved", "paper"])
+@pytest.mark.parametrize("method", ["improved", "paper-text", "paper"])
 def test_continuity_is_continuous_for_a_smooth_field_and_finds_a_dolp_step(method):
     """DCD (the largest 8-connected region of GDOLP > 0.15 on blocks of ``dcd_downsample`` sensor
     pixels) is 0 on a smooth DoLP ramp; a DoLP step along a 100 px circle (~63 blocks of 10 px)

@@ -18,7 +18,7 @@ from recon_synth import plane_scene, synthetic_camera
 def results():
     cam = synthetic_camera((192, 192))
     sc = plane_scene(cam, z0_m=0.8, tilt_rad=np.radians(30), n_s=1.55, rng=np.random.default_rng(3))
-    return cam, {m: reconstruct(sc["raw"], cam, method=m) for m in ("paper", "improved")}
+    return cam, {m: reconstruct(sc["raw"], cam, method=m) for m in ("paper-text", "paper", "improved")}
 
 
 def _plain(x, where="summary"):
@@ -46,7 +46,7 @@ def _same(a, b):
     return a == b and (type(a) is type(b) or {type(a), type(b)} <= {int, float})
 
 
-@pytest.mark.parametrize("method, binning", [("paper", 1), ("improved", 2)])
+@pytest.mark.parametrize("method, binning", [("paper-text", 1), ("paper", 2), ("improved", 2)])
 def test_summary_of_a_reconstruction_is_json_ready_and_describes_it(results, method, binning, tmp_path):
     cam, res = results[0], results[1][method]
     s = res.summary()
@@ -65,7 +65,8 @@ def test_summary_of_a_reconstruction_is_json_ready_and_describes_it(results, met
     assert s["raw_depth_coverage"] == res.coverage and 0 < res.coverage <= 1
     assert (s["dcd"], s["continuous"]) == (res.dcd, res.continuous)
     assert set(s["timings_s"]) == set(STAGES) | {"total"}
-    assert s["settings"] == dataclasses.asdict(cam.reconstruction.updated(method=method))
+    # (as JSON holds them: a tuple setting such as paper.trim_deg is a list)
+    assert s["settings"] == json.loads(json.dumps(dataclasses.asdict(cam.reconstruction.updated(method=method))))
 
 
 def test_summary_counts_finite_depths_and_carries_segments_of_a_built_result():
