@@ -85,18 +85,27 @@ def stretch_contrast(patches: np.ndarray, *, low: float = 0.01, high: float = 0.
 def script_cepstra(patches: np.ndarray, *, ring_min_px: float, ring_max_px: float, sigma_px: float,
                    axis_halfwidth: int = 1, workers: int | None = None) -> np.ndarray:
     """Steps 1-3 of the module docstring for (N, n, n) patches: the smoothed, masked |power cepstrum|,
-    (N, n, n) float64, centred (``fftshift``: zero quefrency at index ``n // 2``)."""
+    float64, centred (zero quefrency at index ``m // 2`` of each side ``m``) and cropped to the ring plus
+    the Gaussian's reach (beyond it every value is 0, so the crop changes no value and no spot).
+
+    The log power spectrum of a real patch is real and even, so its inverse transform is real: the
+    half-spectrum transforms (``rfft2``/``irfft2``) give the script's ``|ifft2(log |fft2|^2)|`` exactly.
+    """
     p = stretch_contrast(patches)
     n = p.shape[-1]
-    spec = sfft.fft2(p * script_hann(n), workers=workers)
-    power = np.abs(spec) ** 2
+    power = np.abs(sfft.rfft2(p * script_hann(n), workers=workers)) ** 2
     tiny = np.finfo(np.float64).tiny
-    cep = np.abs(sfft.fftshift(sfft.ifft2(np.log(np.maximum(power, tiny)), workers=workers), axes=(-2, -1)))
+    cep = sfft.irfft2(np.log(np.maximum(power, tiny)), s=(n, n), workers=workers)
     c = n // 2
-    r = np.hypot(*np.meshgrid(np.arange(n) - c, np.arange(n) - c, indexing="ij"))
+    reach = int(np.ceil(ring_max_px)) + (2 * int(np.ceil(2 * sigma_px)) + 1 if sigma_px > 0 else 1)
+    half = min(c, reach)
+    idx = (np.arange(c - half, min(n, c + half + 1)) - c) % n        # the centred crop of the unshifted cepstrum
+    cep = np.abs(cep[:, idx][:, :, idx])
+    off = np.arange(idx.size) - half
+    r = np.hypot(*np.meshgrid(off, off, indexing="ij"))
     keep = (r >= ring_min_px) & (r <= ring_max_px)
     # the script zeroes rows m with m1/2 - w + 1 < m < m1/2 + w + 1 (1-based): the centre row for w = 1
-    band = np.abs(np.arange(n) - c) < axis_halfwidth
+    band = np.abs(off) < axis_halfwidth
     keep &= ~band[:, None] & ~band[None, :]
     cep *= keep
     if sigma_px > 0:
@@ -160,17 +169,22 @@ def two_spot_angles(cepstra: np.ndarray, *, spot_radius_px: int = 2, noise_facto
 
 def script_angles_deg(img: np.ndarray, starts_v: np.ndarray, starts_u: np.ndarray, window_px: int, *,
                       ring_min_px: float, ring_max_px: float, sigma_px: float, spot_radius_px: int,
-                      noise_factor: float, third_peak_ratio: float, workers: int | None = None) -> ScriptSpots:
+                      noise_factor: float, third_peak_ratio: float) -> ScriptSpots:
     """The script's reading of every window of ``img`` (its top-left corners ``starts_v`` x ``starts_u``),
-    as (gv * gu,) arrays in row-major order; windows in batches (vectorized within a batch)."""
+    as (gv * gu,) arrays in row-major order; batches of windows (vectorized within a batch) on parallel
+    threads (:func:`em3d_core.runtime.map_parallel`, one FFT thread each), with the serial loop's values."""
+    from em3d_core.runtime import map_parallel
+
     view = np.lib.stride_tricks.sliding_window_view(np.asarray(img, dtype=np.float64), (window_px, window_px))
     vv, uu = (g.ravel() for g in np.meshgrid(starts_v, starts_u, indexing="ij"))
-    parts = []
-    for a in range(0, vv.size, _BATCH):
+
+    def batch(a: int) -> ScriptSpots:
         cep = script_cepstra(view[vv[a:a + _BATCH], uu[a:a + _BATCH]], ring_min_px=ring_min_px,
-                             ring_max_px=ring_max_px, sigma_px=sigma_px, workers=workers)
-        parts.append(two_spot_angles(cep, spot_radius_px=spot_radius_px, noise_factor=noise_factor,
-                                     third_peak_ratio=third_peak_ratio))
+                             ring_max_px=ring_max_px, sigma_px=sigma_px, workers=1)
+        return two_spot_angles(cep, spot_radius_px=spot_radius_px, noise_factor=noise_factor,
+                               third_peak_ratio=third_peak_ratio)
+
+    parts = map_parallel(batch, list(range(0, vv.size, _BATCH)))
     if not parts:
         empty = np.zeros(0)
         return ScriptSpots(empty, np.zeros(0, dtype=bool), empty, empty, empty, empty)

@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from scipy import ndimage
+from scipy import signal
 
 from em3d_core.camera import Camera, Reconstruction, depth_from_angle
 from em3d_core.completion import reject_far_from_median, reject_outliers, rescue_agreeing
@@ -71,7 +71,7 @@ def script_cue(raw: np.ndarray, camera: Camera) -> DepthCue:
     ps, cal, sensor = camera.reconstruction.paper, camera.calibration, camera.sensor
     img = np.asarray(raw, dtype=np.float32)
     if ps.raw_median_px > 1:
-        img = ndimage.median_filter(img, ps.raw_median_px, mode="constant", cval=0.0)
+        img = signal.medfilt2d(img, ps.raw_median_px)      # (ndimage's median, the same values, is slower)
     win = min(int(ps.cepstrum_window_px), 2 * (min(img.shape) // 2))
     sv = window_starts(img.shape[0], win, ps.cepstrum_stride_px)
     su = window_starts(img.shape[1], win, ps.cepstrum_stride_px)

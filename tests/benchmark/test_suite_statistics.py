@@ -37,17 +37,17 @@ def test_suite_gates_read_the_statistics(tmp_path):
 
 
 def test_the_suite_rule_needs_every_headline_statistic_no_worse():
-    from benchmark.gates import suite_rule
+    from benchmark.gates import GATED_SUITE_METHODS, suite_rule
     from benchmark.groups import HEADLINE_METRICS
 
     base = {m: {f"{q}.{k}": 1.0 for k in HEADLINE_METRICS for q in ("median", "p90")}
-            for m in ("em3d_paper", "em3d_improved")}
+            for m in GATED_SUITE_METHODS}
     same = {m: dict(v) for m, v in base.items()}
     assert suite_rule(base, same)[0] is False                    # nothing better: no reason to move gates
     better = {m: dict(v) for m, v in base.items()}
     better["em3d_improved"]["median.depth.normalized_error"] = 0.5
     allowed, lines = suite_rule(base, better)
-    assert allowed and len(lines) == 2 * 2 * len(HEADLINE_METRICS)
+    assert allowed and len(lines) == len(GATED_SUITE_METHODS) * 2 * len(HEADLINE_METRICS)
     mixed = {m: dict(v) for m, v in better.items()}
     mixed["em3d_paper"]["p90.shape.relief_error_mm"] = 1.02      # one statistic worse: not allowed
     assert suite_rule(base, mixed)[0] is False
