@@ -658,6 +658,9 @@ def dataclass_from_dict(cls: type, data: Any, where: str) -> Any:
             required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
             if required or cls in _COMPLETE_IN_FILE:
                 raise InputError("missing required field", field=key)
+            if cls is Camera and hints[name] in _COMPLETE_IN_FILE:
+                raise InputError(f"missing table [{name}]: a camera file spells out the hardware ([sensor], "
+                                 "[illumination], [optics]); `em3d camera` prints a complete one", field=key)
             continue
         kwargs[name] = _coerce(hints[name], data[name], key)
     return cls(**kwargs)

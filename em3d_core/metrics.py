@@ -641,6 +641,7 @@ def load_truth(truth_dir: str | Path) -> Truth:
     ch = read_exr(d / "truth.exr", required=("Z", "N.X", "N.Y", "N.Z", "material", "mask"))
     meta = read_json(d / "meta.json")
     objects = meta.get("objects", []) if isinstance(meta, dict) else []
+    _check_truth(ch, d / "truth.exr")
     z = ch["Z"].astype(float)
     z[~np.isfinite(z) | (z <= 0)] = np.nan
     normals = np.stack([ch["N.X"], ch["N.Y"], ch["N.Z"]], axis=-1).astype(float)
@@ -648,6 +649,25 @@ def load_truth(truth_dir: str | Path) -> Truth:
     mask = (ch["mask"] > 0.5) & np.isfinite(z)
     objects = _objects_dolp_index(d, normals, ids, mask, list(objects))
     return Truth(z=z, normals=normals, object_id=ids, mask=mask, objects=objects)
+
+
+def _check_truth(ch: dict[str, np.ndarray], path: Path) -> None:
+    """Refuse a truth whose object pixels cannot be scored rather than drop them: a pixel of an
+    object (``material`` >= 0) needs a depth ``Z`` that is a positive finite number and finite normals.
+    The background (``material`` -1) is no surface, whatever its ``Z`` holds (NaN, 0 or +inf).
+
+    Raises
+    ------
+    InputError : naming the file, the channel and the first bad pixel.
+    """
+    on_object = np.nan_to_num(ch["material"], nan=-1.0) >= 0
+    checks = [("Z", on_object & ~(np.isfinite(ch["Z"]) & (ch["Z"] > 0)), "no positive finite depth (m)")]
+    checks += [(c, on_object & ~np.isfinite(ch[c]), "a NaN or infinite normal") for c in ("N.X", "N.Y", "N.Z")]
+    for channel, bad, what in checks:
+        if bad.any():
+            v, u = np.argwhere(bad)[0]
+            raise InputError(f"{int(bad.sum())} pixel(s) of an object (material >= 0) have {what}, first at row "
+                             f"{v}, column {u}", path=path, field=channel)
 
 
 def load_recon(recon_dir: str | Path) -> Recon:

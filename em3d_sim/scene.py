@@ -263,6 +263,9 @@ def _parse(data: Any, base_dir: Path, where: Path | None, library: dict[str, Mat
     if not isinstance(obj_data, list):
         raise InputError("must be an array of tables ([[objects]])", field="objects")
     objects = tuple(_object(od, i, base_dir, library) for i, od in enumerate(obj_data))
+    if not objects:
+        raise InputError("a scene needs at least one object ([[objects]]); the frame would be empty",
+                         field="objects")
     names = [o.name for o in objects]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
@@ -312,6 +315,9 @@ def _object(d: Any, index: int, base_dir: Path, library: dict[str, Material]) ->
     }
     if "position" in d:
         kw["position"] = tuple(floats(d["position"], 3, f"{key}.position"))
+        if not kw["position"][2] > 0:
+            raise InputError(f"is behind the camera (z = {kw['position'][2]:g} m; the camera looks along +z, "
+                             "objects need z > 0)", field=f"{key}.position")
     if "rotation_deg" in d:
         kw["rotation_deg"] = tuple(floats(d["rotation_deg"], 3, f"{key}.rotation_deg"))
     if "radius" in d:

@@ -14,8 +14,9 @@ def check_frame(raw: np.ndarray, camera: Camera, *, path: str | None = None) -> 
     """Reject frames that cannot be reconstructed, with one clear message (:class:`InputError`).
 
     Shape / bit depth / finiteness (:func:`em3d_core.polarimetry.check_raw`), a camera without
-    calibration, a black frame (99.9th percentile within 1 % of the range above the dark level) and
-    a saturated one (more than half the pixels at the top code).
+    calibration, a black frame (99.9th percentile within 1 % of the range above the dark level), a
+    saturated one (more than half the pixels at the top code) and a constant one (every pixel the same:
+    no texture, so no depth cue).
     """
     check_raw(raw, camera, path=path)
     if camera.calibration is None:
@@ -31,6 +32,9 @@ def check_frame(raw: np.ndarray, camera: Camera, *, path: str | None = None) -> 
     if np.mean(sample >= top) > 0.5:
         raise InputError(f"the frame is saturated (more than half the pixels at {top}): reduce the exposure",
                          path=path)
+    if r.min() == r.max():
+        raise InputError(f"the frame is constant (every pixel {r.flat[0]} counts): it holds no texture, so no "
+                         "depth cue", path=path)
 
 
 def resize_mask(mask: np.ndarray, shape: tuple[int, int], frame_shape: tuple[int, int], binning: int) -> np.ndarray:

@@ -45,7 +45,11 @@ def generate_cmd(config: Path | None, out: Path, n: int | None, workers: int | N
 
     if drjit_threads < 1:
         raise InputError(f"must be >= 1, got {drjit_threads}", field="--drjit-threads")
+    if n is not None and n < 1:
+        raise InputError(f"must be >= 1 (the number of samples), got {n}", field="--n")
     cfg = load_config(config, seed=seed, n=n)
+    if cfg.n < 1:
+        raise InputError(f"must be >= 1 (the number of samples), got {cfg.n}", path=config, field="n")
     res = generate(cfg, out, workers=workers, scheduler=scheduler, drjit_threads=drjit_threads, force=force,
                    progress=not quiet)
     click.echo(f"{res.out}: {res.done} made, {res.skipped} already complete, {len(res.failed)} failed "
