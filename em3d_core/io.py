@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any, Iterator, Mapping
 
@@ -55,7 +56,9 @@ def prepare_out_dir(out: str | Path, names: list[str], *, force: bool) -> Path:
     """Create ``out`` and refuse, unless ``force``, when any of ``names`` already exists in it.
 
     A folder that cannot be made (a file on its path, no permission, a read-only or virtual file
-    system) is an InputError naming it.
+    system) is an InputError naming it. The hidden temporaries a killed run left beside ``names``
+    (:func:`atomic_path`'s ``.<stem>.<random>.tmp<suffix>``, also inside a folder among ``names``) are
+    removed.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -69,7 +72,109 @@ def prepare_out_dir(out: str | Path, names: list[str], *, force: bool) -> Path:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise InputError(f"cannot create the output folder ({exc.strerror or exc})", path=out) from None
+    remove_stale_temporaries(out, names)
     return out
+
+
+#: :func:`atomic_path`'s temporaries: ``.<stem>.<12 hex digits>.tmp<suffix>``
+_TEMPORARY_RE = re.compile(r"^\.(?P<stem>.*)\.[0-9a-f]{12}\.tmp(?P<suffix>.*)$")
+
+
+def remove_stale_temporaries(out: Path, names: list[str]) -> list[Path]:
+    """Remove the temporaries of :func:`atomic_path` that a killed run left for ``names`` in ``out``
+    (a temporary of one of the files, or any temporary inside one of the folders); return them.
+
+    Only a killed process leaves one (an exception removes its own), so on the next run into the
+    folder they are debris. Another command running into the same folder at the same time would lose
+    its temporaries: one command per output folder at a time.
+    """
+    removed = []
+    wanted = set(names)
+    folders = [out] + [out / n for n in names if (out / n).is_dir()]
+    for folder in folders:
+        for p in folder.iterdir():
+            m = _TEMPORARY_RE.match(p.name)
+            if m is None or not p.is_file():
+                continue
+            if folder != out or m["stem"] + m["suffix"] in wanted:
+                with contextlib.suppress(FileNotFoundError):
+                    p.unlink()
+                removed.append(p)
+    return removed
+
+
+def incomplete_marker(kind: str) -> str:
+    """The name of the file that marks an output folder whose ``em3d KIND`` run has not finished."""
+    return f"INCOMPLETE-{kind}.txt"
+
+
+def check_complete(folder: str | Path, kind: str) -> None:
+    """Refuse a folder whose ``em3d KIND`` outputs are incomplete (its run was interrupted)."""
+    folder = Path(folder)
+    if (folder / incomplete_marker(kind)).exists():
+        raise InputError(f"holds an incomplete set of `em3d {kind}` outputs ({incomplete_marker(kind)}: its run "
+                         f"was interrupted); rerun `em3d {kind}` into it", path=folder)
+
+
+@contextlib.contextmanager
+def output_set(out: str | Path, names: list[str], *, force: bool, kind: str,
+               stale: tuple[str, ...] = ()) -> Iterator[Path]:
+    """An output folder whose set of files is whole, or marked incomplete.
+
+    Yields ``out`` (made by :func:`prepare_out_dir`; existing ``names`` or ``stale`` need ``force``)
+    with a marker file :func:`incomplete_marker` in it, written before the block and removed when the
+    block succeeds: a folder holding it is an interrupted run's, which readers refuse
+    (:func:`check_complete`) and a rerun replaces without ``--force`` (saying so). When the block
+    succeeds, the files of ``names`` (and those inside folders among ``names``, e.g. ``figures/``) and
+    of ``stale`` (outputs of other commands made from the old set, e.g. ``metrics.json``) that the
+    block did not write are removed: ``--force`` replaces the whole set. Nothing else in ``out`` is
+    touched. Where the block fails before writing anything, the marker goes again (and ``out`` too
+    when it was made here and is empty): the folder is as it was.
+    """
+    import warnings
+
+    out = Path(out)
+    marker = out / incomplete_marker(kind)
+    incomplete = marker.is_file()
+    if incomplete:
+        warnings.warn(f"{out}: holds an incomplete set of `em3d {kind}` outputs (an interrupted run); "
+                      f"replacing it", RuntimeWarning, stacklevel=3)
+    created = not out.exists()
+    prepare_out_dir(out, list(names) + list(stale), force=force or incomplete)
+    before = _file_states(out, list(names) + list(stale))
+    with atomic_path(marker) as tmp:
+        tmp.write_text(f"`em3d {kind}` is writing this folder's outputs ({', '.join(names)}), or was "
+                       f"interrupted doing so: rerun it to replace them.\n")
+    try:
+        yield out
+    except BaseException:
+        if _file_states(out, list(names) + list(stale)) == before:     # nothing written yet
+            marker.unlink(missing_ok=True)
+            if created:
+                with contextlib.suppress(OSError):
+                    out.rmdir()
+        raise
+    after = _file_states(out, list(names) + list(stale))
+    for rel, state in before.items():
+        if after.get(rel) == state:                  # the old set's file, not rewritten: stale
+            (out / rel).unlink(missing_ok=True)
+    for n in names:
+        if (out / n).is_dir() and not any((out / n).iterdir()):
+            (out / n).rmdir()
+    marker.unlink(missing_ok=True)
+
+
+def _file_states(out: Path, names: list[str]) -> dict[str, tuple[int, int, int]]:
+    """(inode, size, mtime) of every file of ``names`` in ``out`` (files inside folders among them
+    too), keyed by the path relative to ``out``: an atomic rewrite gives a file a new inode."""
+    states = {}
+    for n in names:
+        p = out / n
+        files = [q for q in p.rglob("*") if q.is_file()] if p.is_dir() else [p] if p.is_file() else []
+        for q in files:
+            st = q.stat()
+            states[str(q.relative_to(out))] = (st.st_ino, st.st_size, st.st_mtime_ns)
+    return states
 
 
 def write_json(path: str | Path, data: Any) -> None:

@@ -9,7 +9,7 @@ import numpy as np
 
 from em3d_core.camera import camera_to_dict, load_camera
 from em3d_core.demosaic import METHODS
-from em3d_core.io import prepare_out_dir, read_raw, write_exr, write_json
+from em3d_core.io import output_set, read_raw, write_exr, write_json
 from em3d_core.polarimetry import Polarimetry, check_raw, dark_level, polarimetry as run_polarimetry
 
 EXR_NAME = "polarimetry.exr"
@@ -29,7 +29,7 @@ SETTINGS_ATTRIBUTE = "em3d_polarimetry"
 @click.option("--method", type=click.Choice(METHODS), default="bilinear", show_default=True,
               help="Demosaicking: 'bilinear' (the paper's), 'newton' (Newton polynomial, Li et al. 2019) "
                    "or 'newton_ratio' (the same under the polarization ratio model; most accurate, slower).")
-@click.option("--force", is_flag=True, help="Replace existing outputs in --out.")
+@click.option("--force", is_flag=True, help="Replace the existing outputs in --out (the whole set; other files stay).")
 def polarimetry(raw: Path, camera_path: Path, out_dir: Path, method: str, force: bool) -> None:
     """Demosaic the RAW mosaic frame and write its polarization maps.
 
@@ -45,25 +45,25 @@ def polarimetry(raw: Path, camera_path: Path, out_dir: Path, method: str, force:
     cam = load_camera(camera_path)
     frame = read_raw(raw)
     check_raw(frame, cam, path=str(raw))          # before anything is created on disk
-    out = prepare_out_dir(out_dir, [EXR_NAME, JSON_NAME, *FIGURES], force=force)
-    pol = run_polarimetry(frame, cam, method=method, dtype=np.float32, path=str(raw))   # the EXR is float32
+    with output_set(out_dir, [EXR_NAME, JSON_NAME, *FIGURES], force=force, kind="polarimetry") as out:
+        pol = run_polarimetry(frame, cam, method=method, dtype=np.float32, path=str(raw))   # the EXR is float32
 
-    settings = {
-        "raw": str(raw),
-        "raw_dtype": str(frame.dtype),
-        "camera": str(camera_path),
-        "method": method,
-        "frame_shape": list(frame.shape),
-        "dark_level_counts": dark_level(frame, cam),
-        "sensor": camera_to_dict(cam)["sensor"],
-        "units": {"S0": "ADC counts above dark, polarizer-corrected", "S1": "same as S0", "S2": "same as S0",
-                  "dolp": "1", "aolp": "rad in [0, pi), from +u toward +v"},
-    }
-    write_exr(out / EXR_NAME,
-              {"S0": pol.s0, "S1": pol.s1, "S2": pol.s2, "dolp": pol.dolp, "aolp": pol.aolp},
-              attributes={SETTINGS_ATTRIBUTE: json.dumps(settings, sort_keys=True)})
-    write_json(out / JSON_NAME, {**settings, "summary": _summary(pol)})
-    _figures(pol, out, title=Path(raw).name)
+        settings = {
+            "raw": str(raw),
+            "raw_dtype": str(frame.dtype),
+            "camera": str(camera_path),
+            "method": method,
+            "frame_shape": list(frame.shape),
+            "dark_level_counts": dark_level(frame, cam),
+            "sensor": camera_to_dict(cam)["sensor"],
+            "units": {"S0": "ADC counts above dark, polarizer-corrected", "S1": "same as S0", "S2": "same as S0",
+                      "dolp": "1", "aolp": "rad in [0, pi), from +u toward +v"},
+        }
+        write_exr(out / EXR_NAME,
+                  {"S0": pol.s0, "S1": pol.s1, "S2": pol.s2, "dolp": pol.dolp, "aolp": pol.aolp},
+                  attributes={SETTINGS_ATTRIBUTE: json.dumps(settings, sort_keys=True)})
+        write_json(out / JSON_NAME, {**settings, "summary": _summary(pol)})
+        _figures(pol, out, title=Path(raw).name)
     click.echo(f"wrote {out / EXR_NAME} ({frame.shape[1]}x{frame.shape[0]}, method {method}), "
                f"{out / JSON_NAME}, {', '.join(str(out / f) for f in FIGURES)}")
 

@@ -33,6 +33,15 @@ def _read_mask(path: Path) -> "np.ndarray":
     return m
 
 
+#: the command's record of its inputs (absolute paths: they differ from one folder to the next, so
+#: they stay out of result.json, which is the same bytes for the same frame and settings)
+PROVENANCE = "provenance.json"
+
+
+def _where(path: Path) -> dict[str, str]:
+    return {"given": str(path), "absolute": str(Path(path).resolve())}
+
+
 @click.command("reconstruct")
 @click.argument("raw", type=click.Path(path_type=Path))
 @click.option("--camera", "camera_path", required=True, type=click.Path(path_type=Path),
@@ -44,7 +53,8 @@ def _read_mask(path: Path) -> "np.ndarray":
 @click.option("--method", type=click.Choice(["paper", "improved"]), default=None,
               help="'paper' (faithful to Supplementary Section 5) or 'improved'; default: the camera "
                    "file's reconstruction.method.")
-@click.option("--force", is_flag=True, help="Replace existing outputs in --out.")
+@click.option("--force", is_flag=True, help="Replace the existing outputs in --out: the whole set, figures/ and a "
+                                            "metrics.json of the old set included; other files stay.")
 @click.option("--no-figures", is_flag=True, help="Skip the stage figures.")
 @click.option("--progress/--no-progress", default=True, show_default=True,
               help="Progress bar (drawn only when stderr is a terminal).")
@@ -54,15 +64,19 @@ def reconstruct(raw: Path, camera_path: Path, out_dir: Path, mask_path: Path | N
 
     Writes OUT/depth.exr (Z in metres, NaN where none; confidence; segment labels), OUT/normals.exr
     (N.X, N.Y, N.Z, camera frame, toward the camera), OUT/result.json (per segment n_s, material,
-    pixels; DCD; raw-depth coverage; seconds per stage; settings), OUT/pointcloud.ply (camera frame,
-    metres) and the stage figures OUT/figures/*.png (like the paper's Fig. S12). The maps are on the
+    pixels; DCD; raw-depth coverage; settings), OUT/pointcloud.ply (camera frame, metres), the depth
+    cue's windows OUT/cue.npz, the stage figures OUT/figures/*.png (like the paper's Fig. S12),
+    OUT/timings.json (seconds per stage) and OUT/provenance.json (the input paths). The maps are on the
     working grid: full resolution for 'paper', 2x2 superpixels for 'improved'.
+
+    While it runs, OUT holds INCOMPLETE-reconstruct.txt: a folder that still holds it after a kill is
+    incomplete; `em3d score` refuses it and a rerun replaces it. --force replaces the whole set of
+    these files (and a metrics.json of the old set); other files in OUT are left alone.
     """
     import numpy as np
 
     from em3d_core.camera import load_camera
-    from em3d_core.errors import InputError
-    from em3d_core.io import prepare_out_dir, read_raw
+    from em3d_core.io import output_set, read_raw, write_json
     from em3d_core.runtime import retain_freed_memory
 
     cam = load_camera(camera_path)
@@ -73,18 +87,14 @@ def reconstruct(raw: Path, camera_path: Path, out_dir: Path, mask_path: Path | N
     check_frame(frame, cam, path=str(raw))              # before anything is created on disk
     retain_freed_memory()                                 # full-grid temporaries reuse mapped pages
     mask = _read_mask(mask_path) if mask_path is not None else None
-    created = not out_dir.exists()
-    prepare_out_dir(out_dir, list(OUTPUT_FILES), force=force)
-    try:
+    # the whole set or a marked one: a frame the reconstruction refuses (no DH signal) leaves the
+    # folder as it was; --force replaces the whole set (old figures and the old set's metrics.json too)
+    with output_set(out_dir, [*OUTPUT_FILES, PROVENANCE], force=force, kind="reconstruct",
+                    stale=("metrics.json",)) as out:
         result = run_reconstruct(frame, cam, mask=mask, method=method, progress=progress)
-    except InputError:
-        # a frame the reconstruction refuses (no DH signal): no output, and no folder left behind
-        if created and out_dir.is_dir() and not any(out_dir.iterdir()):
-            out_dir.rmdir()
-        raise
-    summary = save_result(result, out_dir, force=True, figures=not no_figures,
-                          extra={"inputs": {"raw": str(raw), "camera": str(camera_path),
-                                            "mask": str(mask_path) if mask_path else None}})
+        summary = save_result(result, out, force=True, figures=not no_figures)
+        write_json(out / PROVENANCE, {"inputs": {"raw": _where(raw), "camera": _where(camera_path),
+                                                 "mask": _where(mask_path) if mask_path else None}})
     for s in summary["segments"]:
         sigma = s.get("n_s_sigma")
         sig = f"{sigma:.3f}" if isinstance(sigma, (int, float)) and np.isfinite(sigma) else None

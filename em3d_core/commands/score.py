@@ -7,7 +7,7 @@ import click
 import numpy as np
 
 from em3d_core.boundaries import TOLERANCE_PX
-from em3d_core.io import prepare_out_dir, write_json
+from em3d_core.io import check_complete, prepare_out_dir, write_json
 from em3d_core.metrics import as_float
 from em3d_core.metrics import score as score_dirs
 
@@ -66,6 +66,8 @@ def score(recon_dir: Path, truth_dir: Path, out: Path | None, force: bool, as_js
     when the two differ. Depth discontinuities: the segment boundaries against the truth's, precision,
     recall and F-score within a tolerance of 2 sensor pixels.
     """
+    check_complete(recon_dir, "reconstruct")
+    check_complete(truth_dir, "simulate")
     m = score_dirs(recon_dir, truth_dir)
     target = (out or recon_dir) / "metrics.json"
     prepare_out_dir(target.parent, [target.name], force=force)

@@ -12,7 +12,7 @@ from em3d_core.runtime import map_parallel
 __all__ = ["OUTPUT_FILES", "save_result", "cue_arrays"]
 
 
-OUTPUT_FILES = ("depth.exr", "normals.exr", "result.json", "pointcloud.ply", "cue.npz", "figures")
+OUTPUT_FILES = ("depth.exr", "normals.exr", "result.json", "timings.json", "pointcloud.ply", "cue.npz", "figures")
 
 
 def cue_arrays(cue) -> dict[str, np.ndarray]:
@@ -31,12 +31,14 @@ def cue_arrays(cue) -> dict[str, np.ndarray]:
 def save_result(result: ReconstructionResult, out_dir, *, force: bool = False, figures: bool = True,
                 extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Write ``depth.exr`` (Z, confidence, segment), ``normals.exr``, ``result.json``,
-    ``pointcloud.ply``, the depth cue's windows (``cue.npz``, :func:`cue_arrays`) and the stage figures
-    (``figures/``) into ``out_dir``.
+    ``pointcloud.ply``, the depth cue's windows (``cue.npz``, :func:`cue_arrays`), the stage figures
+    (``figures/``) and the seconds per stage (``timings.json``: wall-clock times, which differ from run to
+    run; every other file is the same bytes for the same frame and settings) into ``out_dir``.
 
     The EXR files are uncompressed (lossless, like any EXR compression; ~4x faster to write than
     ZIP). They, the point cloud and the figures are written side by side (:func:`em3d_core.runtime.map_parallel`).
-    Refuses to overwrite existing outputs unless ``force``. Returns the ``result.json`` content.
+    Refuses to overwrite existing outputs unless ``force``. Returns the ``result.json`` content with
+    ``timings_s``.
     """
     import json
 
@@ -84,5 +86,7 @@ def save_result(result: ReconstructionResult, out_dir, *, force: bool = False, f
     done = map_parallel(lambda job: job(), ([draw_figures] if figures else []) + [write_maps, write_points, write_cue])
     if figures:
         summary["figures"] = done[0]
+    timings = summary.pop("timings_s")
+    write_json(out / "timings.json", {"timings_s": timings})
     write_json(out / "result.json", summary)
-    return summary
+    return {**summary, "timings_s": timings}

@@ -184,8 +184,12 @@ def run_sample(cfg: DatasetConfig, index: int, library: tuple[str, ...], root: s
             raise RuntimeError(f"the sample function wrote no {', '.join(missing)}")
         meta = read_json(tmp / "meta.json")
         # meta.json must be the same bytes however and wherever the sample is made: the simulator's
-        # timings go to the manifest, and its scene file is named relative to the sample folder
-        sim_timings = meta.pop("timings", None) or {}
+        # timings go to the manifest (and its provenance.json gives way to the dataset's provenance),
+        # and its scene file is named relative to the sample folder
+        timings_file = tmp / "timings.json"
+        sim_timings = (read_json(timings_file).get("timings") if timings_file.is_file() else None) or {}
+        for own in (timings_file, tmp / "provenance.json"):
+            own.unlink(missing_ok=True)
         meta = _relative_paths(meta, tmp)
         meta["provenance"] = options["provenance"]
         meta["dataset"] = {"id": sid, "index": spec["index"], "sample_seed": spec["seed"],

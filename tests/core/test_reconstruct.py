@@ -108,7 +108,8 @@ def test_save_result_writes_every_output(sphere, tmp_path):
     js = json.loads((out / "result.json").read_text())
     n0 = res.segments[0].n_s
     assert (js["segments"][0]["n_s"] is None) if np.isnan(n0) else js["segments"][0]["n_s"] == pytest.approx(n0)
-    assert {"dcd", "raw_depth_coverage", "timings_s", "settings"} <= set(js)
+    assert {"dcd", "raw_depth_coverage", "settings"} <= set(js) and "timings_s" not in js
+    assert set(json.loads((out / "timings.json").read_text())["timings_s"]) >= {"polarimetry", "total"}
     head = (out / "pointcloud.ply").read_bytes()[:400].decode("ascii", "ignore")
     n_pts = int(head.split("element vertex ")[1].split()[0])
     assert n_pts == int(np.isfinite(res.depth).sum())

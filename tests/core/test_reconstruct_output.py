@@ -13,7 +13,7 @@ from em3d_core.io import read_exr, read_exr_attributes
 from em3d_core.reconstruct import OUTPUT_FILES, reconstruct, save_result
 from recon_synth import plane_scene, synthetic_camera
 
-WRITTEN = {"depth.exr", "normals.exr", "result.json", "pointcloud.ply", "cue.npz"}       # without the figures
+WRITTEN = {"depth.exr", "normals.exr", "result.json", "timings.json", "pointcloud.ply", "cue.npz"}   # without the figures
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +90,9 @@ def test_outputs_read_back_as_the_result(result, tmp_path):
     assert js["depth_coverage"] == pytest.approx(0.75) and js["method"] == "improved"
     assert [(s["label"], s["pixels"], s["material"]) for s in js["segments"]] == \
         [(s.label, s.pixels, s.material) for s in result.segments]
-    assert js["timings_s"] == pytest.approx(result.timings_s)
+    # the wall-clock seconds in timings.json, not in result.json (which is the same bytes run after run)
+    assert "timings_s" not in js and summary["timings_s"] == result.timings_s
+    assert json.loads((out / "timings.json").read_text())["timings_s"] == pytest.approx(result.timings_s)
     assert js["settings"] == json.loads(json.dumps(result.settings))
 
 

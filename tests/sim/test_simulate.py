@@ -1,6 +1,8 @@
 """simulate_scene end to end on a small virtual sensor: files, determinism, windows."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -53,7 +55,9 @@ def test_outputs_channels_and_meta(full):
     assert cam.sensor.roi == (0, 0, 160, 128) and cam.sensor.width_px == 160
     m = read_json(out / "meta.json")
     assert m["settings"]["seed"] == 3 and m["settings"]["spp"] == 8
-    assert m["versions"]["mitsuba"] and m["timings"]["render_s"] > 0
+    assert m["versions"]["mitsuba"] and "timings" not in m and "scene_file" not in m
+    assert read_json(out / "timings.json")["timings"]["render_s"] > 0                 # wall-clock: its own file
+    assert read_json(out / "provenance.json")["scene_file"]["absolute"] == str(Path(SCENE).resolve())
     assert m["settings"]["variant"].endswith("polarized")
     # blur conserves light away from the frame's edges (normalized kernels)
     mgn = 12
