@@ -10,7 +10,7 @@ import click
 from em3d_core.io import prepare_out_dir
 
 from benchmark.cache import default_cache_dir
-from benchmark.gates import GATES_FILE, check_gates, suite_gates
+from benchmark.gates import GATES_FILE, check_coverage, check_gates, suite_gates, unmatched_runs
 from benchmark.suites import load_suite, suite_names
 
 
@@ -46,7 +46,8 @@ def bench(suite_name: str, out: Path | None, list_only: bool, jobs: int | None, 
     on a Dask cluster, with the same results. Exits 1 when a gate of benchmark/gates.toml fails,
     naming it. A --gates file that gates none of the suite's runs (missing, empty, another suite's) is
     refused before anything runs; with the default file, a suite without gates there (seeds, frames)
-    runs ungated and says so.
+    runs ungated and says so. In a gated suite every run is checked by a gate (its own, or one over the
+    suite's statistics) or listed under [SUITE] as ungated = [...] in the gates file; else refused.
     """
     suite = load_suite(suite_name)
     if list_only:
@@ -72,6 +73,7 @@ def bench(suite_name: str, out: Path | None, list_only: bool, jobs: int | None, 
     gates = suite_gates(suite, gates_file or GATES_FILE)
     if gates_file is not None:
         check_gates(suite, gates, gates_file)
+    ungated = check_coverage(suite, gates, gates_file or GATES_FILE)     # every run gated, or listed ungated
     with contextlib.ExitStack() as stack:
         # the cluster first: a scheduler that does not answer is refused before --out is made
         client = stack.enter_context(dask_engine(opts)) if opts.on_dask else None
@@ -83,6 +85,9 @@ def bench(suite_name: str, out: Path | None, list_only: bool, jobs: int | None, 
     failed = [g for g in summary["gates"] if not g["passed"]]
     n = len(summary["gates"])
     verdict = f"gates {n - len(failed)}/{n} passed" if n else f"suite {suite.name} has no gates (not gated)"
+    n_ungated = len(unmatched_runs(suite, gates)) if gates else 0      # all listed (check_coverage)
+    if n_ungated:
+        verdict += f"; {n_ungated} run(s) listed as ungated ({', '.join(ungated)})"
     click.echo(f"{len(summary['runs'])} runs in {summary['seconds_total']:.1f} s "
                f"({summary['simulated']} simulated, {summary['cached']} cached); {verdict}")
     click.echo(f"report: {out / 'report.md'}  summary: {out / 'summary.json'}")

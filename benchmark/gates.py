@@ -101,6 +101,60 @@ def check_gates(suite: Suite, gates: list[Gate], path: Path) -> None:
                          f"(e.g. {gates[0].where}; see em3d bench --list --suite {suite.name})", path=path)
 
 
+def ungated_patterns(suite: Suite, path: Path = GATES_FILE) -> tuple[str, ...]:
+    """The runs of ``suite`` (and of the suites it includes) that the gates file lists as ungated:
+    ``[SUITE] ungated = ["RUN", "PATTERN-*", ...]`` (shell patterns, like a group's runs)."""
+    data = read_toml(path, what="gates file")
+    out: list[str] = []
+    for name in (suite.name,) + suite.includes:
+        listed = data.get(name, {}).get("ungated", [])
+        if not (isinstance(listed, list) and all(isinstance(x, str) for x in listed)):
+            raise InputError("must be an array of run names or patterns", path=path, field=f"{name}.ungated")
+        out += listed
+    return tuple(out)
+
+
+def unmatched_runs(suite: Suite, gates: list[Gate], ungated: tuple[str, ...] = ()) -> list[str]:
+    """The runs of ``suite`` that no gate checks and ``ungated`` does not list.
+
+    A run is checked by a gate of its own (``runs/RUN``) or by a gate over the statistics of a suite
+    whose runs it is (``suite/all`` of ``suite`` itself covers every run; that of an included suite
+    covers only that suite's runs, whose numbers it was set on).
+    """
+    import fnmatch
+
+    own = {g.where[len("runs/"):] for g in gates if g.where.startswith("runs/")}
+    whole = any(g.where == "suite/all" and g.suite == suite.name for g in gates)
+    covered_by_included = set()
+    for name in suite.includes:
+        if any(g.where == "suite/all" and g.suite == name for g in gates):
+            from benchmark.suites import load_suite
+            covered_by_included |= {r.name for r in load_suite(name).runs}
+    return [r.name for r in suite.runs
+            if not whole and r.name not in own and r.name not in covered_by_included
+            and not any(fnmatch.fnmatchcase(r.name, pat) for pat in ungated)]
+
+
+def check_coverage(suite: Suite, gates: list[Gate], path: Path) -> tuple[str, ...]:
+    """Refuse a gated suite with a run that no gate checks and the file does not list as ungated (a
+    run added to a suite would otherwise pass unchecked); return the ungated patterns.
+
+    Raises
+    ------
+    InputError : naming ``path``, the runs, and the line that lists them as ungated.
+    """
+    ungated = ungated_patterns(suite, path)
+    if not gates:
+        return ungated
+    missing = unmatched_runs(suite, gates, ungated)
+    if missing:
+        shown = ", ".join(missing[:4]) + (f" and {len(missing) - 4} more" if len(missing) > 4 else "")
+        raise InputError(f"{len(missing)} run(s) of suite {suite.name!r} have no gate: {shown}; gate them, or list "
+                         f"them under [{suite.name}] as ungated = [\"RUN\", \"PATTERN-*\"]", path=path,
+                         field=f"{suite.name}.ungated")
+    return ungated
+
+
 def evaluate(gates: list[Gate], values: dict[str, dict[str, dict[str, float]]]) -> list[Verdict]:
     """Check every gate against ``values[where][method][metric]`` (the flat summary)."""
     out = []

@@ -115,3 +115,41 @@ def test_an_ungated_suite_says_so_and_a_gated_one_keeps_its_gates(tmp_path, monk
     explicit = CliRunner().invoke(main, ["bench", "--suite", "frames", "--gates", str(GATES_FILE),
                                          "--out", str(tmp_path / "g")])
     assert explicit.exit_code == 2 and "holds no gate of suite 'frames'" in explicit.stderr
+
+
+def test_every_run_of_a_gated_suite_is_gated_or_listed_as_ungated(tmp_path, monkeypatch):
+    """A gates file that gates some of the suite's runs: the others would pass unchecked, so the suite
+    is refused (exit 2, one line naming the file and the runs) until they are gated or listed under
+    ``[SUITE] ungated``; listed, the suite runs and says how many runs are ungated. The shipped file
+    gates every run of quick and paper (each has gates of its own)."""
+    import benchmark.runner as runner
+    from benchmark.gates import GATES_FILE, suite_gates, unmatched_runs
+    from benchmark.suites import load_suite
+
+    for name in ("quick", "paper", "generalization", "generalization-short"):
+        suite = load_suite(name)
+        assert unmatched_runs(suite, suite_gates(suite, GATES_FILE)) == [], name
+    quick = load_suite("quick")
+    one = '[quick.runs.tilted_plane.em3d_improved]\n"depth.normalized_error" = { max = 0.1 }\n'
+    gates = tmp_path / "some.toml"
+    gates.write_text(one)
+    _never_run(monkeypatch)
+    res = CliRunner().invoke(main, ["bench", "--suite", "quick", "--gates", str(gates), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2, res.output
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(gates) in lines[0] and f"{len(quick.runs) - 1} run(s) of suite 'quick' have no gate" \
+        in lines[0] and "quick.ungated" in lines[0], lines
+    assert not (tmp_path / "o").exists()
+    others = [r.name for r in quick.runs if r.name != "tilted_plane"]
+    gates.write_text('[quick]\nungated = ["calibration_sphere*", "fig3*", "s17_plastic_box-pose-*", "tilted_plane-512"]\n' + one)
+    assert unmatched_runs(quick, suite_gates(quick, gates), ("calibration_sphere*", "fig3*", "s17_plastic_box-pose-*",
+                                                               "tilted_plane-512")) == []
+    monkeypatch.setattr(runner, "run_suite", lambda suite, opts, progress=True, client=None: {
+        "runs": [{"name": r.name} for r in suite.runs], "errors": [], "simulated": 0, "cached": 10,
+        "seconds_total": 1.0, "gates": [{"gate": "g", "passed": True, "value": 0.01}]})
+    res = CliRunner().invoke(main, ["bench", "--suite", "quick", "--gates", str(gates), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 0, res.output
+    assert f"gates 1/1 passed; {len(others)} run(s) listed as ungated" in res.output
+    gates.write_text('[quick]\nungated = "fig3*"\n' + one)
+    res = CliRunner().invoke(main, ["bench", "--suite", "quick", "--gates", str(gates), "--out", str(tmp_path / "p")])
+    assert res.exit_code == 2 and "quick.ungated: must be an array" in res.stderr
