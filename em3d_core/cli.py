@@ -65,8 +65,8 @@ class _Em3dGroup(click.Group):
     def invoke(self, ctx: click.Context) -> object:
         """Run the subcommand behind the one error boundary of every command.
 
-        Bad input (:class:`InputError`, or an OS error on the user's files such as no permission or a
-        full disk): one line, exit status 2. An interrupt: one line, exit status 130. Click's own
+        Bad input (:class:`InputError`, a usage error such as an unknown option or a bad option value,
+        or an OS error on the user's files such as no permission or a full disk): one line, exit status 2. An interrupt: one line, exit status 130. Click's own
         exceptions (usage errors, ``ctx.exit``) and ``SystemExit`` pass. Anything else is a bug: one
         line naming a log file that holds the traceback, exit status 1.
         """
@@ -82,6 +82,11 @@ class _Em3dGroup(click.Group):
         except KeyboardInterrupt:
             click.echo("em3d: interrupted", err=True)
             ctx.exit(130)
+        except click.UsageError as exc:       # a bad option or argument: one line too, naming it
+            where = exc.ctx.command_path if exc.ctx is not None else "em3d"
+            message = "; ".join(line.strip() for line in exc.format_message().splitlines() if line.strip())
+            click.echo(f"em3d: error: {message} (see {where} --help)", err=True)
+            ctx.exit(exc.exit_code)
         except (click.ClickException, click.exceptions.Exit, click.exceptions.Abort):
             raise
         except Exception as exc:

@@ -176,7 +176,6 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, psf_stack, case, pattern):
            if case == "options_before" else run(*args))
     assert res.exit_code == 2, res.output
     err = res.stderr.strip()
-    if case != "options_before":                           # click's usage errors print a usage line too
-        assert "\n" not in err and err.startswith("em3d: error:"), err
+    assert "\n" not in err and err.startswith("em3d: error:"), err     # a usage error is one line too
     assert pattern in err
     assert not out.exists()
