@@ -295,7 +295,8 @@ def read_image(path: str | Path) -> np.ndarray:
 
     Single-image greyscale PNGs of 16 or 8 bits (the raw frames) are decoded by Pillow directly:
     the same array, without imageio's plugin search and its ~0.1 s import. Everything else goes
-    through imageio.
+    through imageio, whose warnings about its plugins are not the user's (a damaged file is reported
+    by the exception alone).
     """
     from PIL import Image
 
@@ -307,9 +308,13 @@ def read_image(path: str | Path) -> np.ndarray:
                     return np.asarray(im)
         except (OSError, SyntaxError, ValueError):   # not a PNG, or a damaged one: imageio reads or rejects it
             pass
+    import warnings
+
     import imageio.v3 as iio
 
-    return iio.imread(path)
+    with warnings.catch_warnings():     # imageio's plugin search warns about its own plugins (DICOM)
+        warnings.simplefilter("ignore")
+        return iio.imread(path)
 
 
 def write_raw_png(path: str | Path, raw: np.ndarray) -> None:

@@ -96,6 +96,8 @@ def preview_cmd(root: Path, out: Path | None, max_samples: int) -> None:
 
     if max_samples < 1:
         raise InputError(f"must be >= 1, got {max_samples}", field="--max-samples")
+    if not (root / "dataset.json").is_file():
+        raise InputError("is not a dataset folder (no dataset.json: em3d dataset generate makes one)", path=root)
     out = out or root / "preview.png"
     shown = preview_figure(root, out, max_samples=max_samples)
     click.echo(f"{out}: {len(shown)} sample(s)")
