@@ -226,3 +226,100 @@ def test_a_deprecated_camera_layout_is_one_warning_line_and_still_works(tmp_path
     warn = [ln for ln in res.stderr.splitlines() if "warning" in ln]
     assert len(warn) == 1 and warn[0].startswith("em3d: warning: ") and "old_camera.toml" in warn[0]
     assert "deprecated" in warn[0] and (tmp_path / "rec" / "depth.exr").is_file()
+
+
+# --------------------------------------------------------------- accepted before, wrong: now refused
+def test_a_camera_file_without_a_hardware_table_names_it(tmp_path):
+    import tomllib
+
+    import tomli_w
+
+    cam, raw = _camera_and_frame(tmp_path)
+    for table in ("sensor", "illumination", "optics"):
+        d = tomllib.loads(cam.read_text())
+        del d[table]
+        (tmp_path / f"no_{table}.toml").write_text(tomli_w.dumps(d))
+        res = CliRunner().invoke(main, ["reconstruct", str(raw), "--camera", str(tmp_path / f"no_{table}.toml"),
+                                        "--out", str(tmp_path / "out"), "--no-progress"])
+        _one_error_line(res, f"no_{table}.toml", f"{table}: missing table [{table}]")
+    d = tomllib.loads(cam.read_text())
+    del d["reconstruction"]                                   # settings may default: still read
+    from em3d_core.camera import camera_from_dict, preset_camera
+    assert camera_from_dict(d).reconstruction == preset_camera("em3d-prototype").reconstruction
+
+
+@pytest.mark.parametrize("frame, message", [
+    ("constant", "the frame is constant (every pixel 1500 counts): it holds no texture, so no depth cue"),
+    ("gradient", "no depth: no window of the frame holds a depth cue"),
+])
+def test_a_frame_without_a_depth_cue_is_refused_and_leaves_no_folder(tmp_path, frame, message):
+    """Before: an all-NaN depth map, exit 0. A frame that reconstructs (noise) still does."""
+    from em3d_core.camera import preset_camera
+    from em3d_core.io import write_raw_png
+
+    cam, _ = _camera_and_frame(tmp_path)
+    h, w = preset_camera("em3d-prototype").frame_shape
+    img = np.full((h, w), 1500, np.uint16) if frame == "constant" else \
+        np.tile(np.linspace(500, 3000, w), (h, 1)).astype(np.uint16)
+    write_raw_png(tmp_path / f"{frame}.png", img)
+    res = CliRunner().invoke(main, ["reconstruct", str(tmp_path / f"{frame}.png"), "--camera", str(cam),
+                                    "--out", str(tmp_path / "out"), "--no-progress", "--no-figures"])
+    _one_error_line(res, f"{frame}.png", message)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("change, field", [
+    (lambda s: s.__setitem__("objects", []), "objects: a scene needs at least one object"),
+    (lambda s: s["objects"][0].__setitem__("position", [0.0, 0.0, -0.6]), "objects[0].position: is behind the camera"),
+    (lambda s: s["objects"][0].__setitem__("position", [5.0, 0.0, 0.6]), "objects: no object of the scene is in view"),
+])
+def test_a_scene_that_renders_nothing_is_refused(tmp_path, change, field):
+    import tomllib
+
+    import tomli_w
+
+    repo = Path(__file__).resolve().parents[1]
+    scene = tomllib.loads((repo / "scenes" / "tilted_plane.toml").read_text())
+    change(scene)
+    path = repo / "scenes" / f".test-{tmp_path.name}.toml"      # beside the scene's texture images
+    try:
+        path.write_text(tomli_w.dumps(scene))
+        res = CliRunner().invoke(main, ["simulate", str(path), "--out", str(tmp_path / "s"), "--roi",
+                                        "1160,960,128,128", "--spp", "1", "--quiet"])
+    finally:
+        path.unlink(missing_ok=True)
+    _one_error_line(res, str(path), field)
+    assert not (tmp_path / "s").exists()
+
+
+@pytest.mark.parametrize("channel, value, message", [
+    ("Z", np.inf, "Z: 12 pixel(s) of an object (material >= 0) have no positive finite depth (m), first at row 1, column 2"),
+    ("Z", -0.5, "Z: 12 pixel(s) of an object"),
+    ("N.Y", np.nan, "N.Y: 12 pixel(s) of an object (material >= 0) have a NaN or infinite normal"),
+])
+def test_a_truth_with_unscorable_object_pixels_is_refused(tmp_path, channel, value, message):
+    """Before: such pixels were dropped without a word. The background (material -1) may hold NaN, 0
+    or +inf: no surface."""
+    sim, rec = tmp_path / "sim", tmp_path / "rec"
+    z = np.full((8, 12), 0.6)
+    ch = {"Z": z, "N.X": 0 * z, "N.Y": 0 * z, "N.Z": -1 + 0 * z, "ior": 1.5 + 0 * z, "material": 0 * z, "mask": 1 + 0 * z}
+    ch["material"][:, 8:] = -1
+    ch["Z"] = np.where(ch["material"] < 0, np.inf, z)
+    write_json(sim / "meta.json", {"objects": [{"id": 0, "name": "plane", "material": "paper", "ior": 1.5}]})
+    write_exr(rec / "depth.exr", {"Z": z})
+    write_exr(sim / "truth.exr", ch)
+    assert CliRunner().invoke(main, ["score", str(rec), "--truth", str(sim)]).exit_code == 0
+    ch[channel] = ch[channel].copy()
+    ch[channel][1:4, 2:6] = value
+    write_exr(sim / "truth.exr", ch)
+    res = CliRunner().invoke(main, ["score", str(rec), "--truth", str(sim), "--force"])
+    _one_error_line(res, "truth.exr", message)
+
+
+def test_dataset_generate_of_no_samples_is_refused(tmp_path):
+    res = CliRunner().invoke(main, ["dataset", "generate", "--out", str(tmp_path / "ds"), "--n", "0", "--quiet"])
+    _one_error_line(res, "--n: must be >= 1")
+    (tmp_path / "zero.toml").write_text("n = 0\n")
+    res = CliRunner().invoke(main, ["dataset", "generate", str(tmp_path / "zero.toml"), "--out", str(tmp_path / "ds")])
+    _one_error_line(res, "zero.toml: n: must be >= 1")
+    assert not (tmp_path / "ds").exists()

@@ -76,6 +76,7 @@ def reconstruct(raw: Path, camera_path: Path, out_dir: Path, mask_path: Path | N
     import numpy as np
 
     from em3d_core.camera import load_camera
+    from em3d_core.errors import InputError
     from em3d_core.io import output_set, read_raw, write_json
     from em3d_core.runtime import retain_freed_memory
 
@@ -92,6 +93,10 @@ def reconstruct(raw: Path, camera_path: Path, out_dir: Path, mask_path: Path | N
     with output_set(out_dir, [*OUTPUT_FILES, PROVENANCE], force=force, kind="reconstruct",
                     stale=("metrics.json",)) as out:
         result = run_reconstruct(frame, cam, mask=mask, method=method, progress=progress)
+        if not np.isfinite(result.depth).any():     # nothing to write: say why instead of an all-NaN map
+            raise InputError(f"no depth: no window of the frame holds a depth cue (raw-depth coverage "
+                             f"{result.coverage:.2f}); the cue reads the double-helix blur "
+                             "of fine texture (check exposure, focus and the camera file)", path=raw)
         summary = save_result(result, out, force=True, figures=not no_figures)
         write_json(out / PROVENANCE, {"inputs": {"raw": _where(raw), "camera": _where(camera_path),
                                                  "mask": _where(mask_path) if mask_path else None}})
