@@ -129,7 +129,7 @@ def output_set(out: str | Path, names: list[str], *, force: bool, kind: str,
     of ``stale`` (outputs of other commands made from the old set, e.g. ``metrics.json``) that the
     block did not write are removed: ``--force`` replaces the whole set. Nothing else in ``out`` is
     touched. Where the block fails before writing anything, the marker goes again (and ``out`` too
-    when it was made here and is empty): the folder is as it was.
+    when it was made here and is empty): the folder is as it was (a marked folder stays marked).
     """
     import warnings
 
@@ -148,7 +148,7 @@ def output_set(out: str | Path, names: list[str], *, force: bool, kind: str,
     try:
         yield out
     except BaseException:
-        if _file_states(out, list(names) + list(stale)) == before:     # nothing written yet
+        if not incomplete and _file_states(out, list(names) + list(stale)) == before:   # nothing written
             marker.unlink(missing_ok=True)
             if created:
                 with contextlib.suppress(OSError):

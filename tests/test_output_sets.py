@@ -59,6 +59,10 @@ def test_a_failure_midway_leaves_a_marked_set_that_a_rerun_replaces(tmp_path):
             write_json(d / "a.json", {"run": 1})
             raise KeyboardInterrupt
     assert (out / incomplete_marker("x")).is_file() and not (out / "b.json").exists()
+    with pytest.warns(RuntimeWarning), pytest.raises(InputError):        # refused again before any write:
+        with output_set(out, ["a.json", "b.json"], force=False, kind="x"):
+            raise InputError("bad frame")
+    assert (out / incomplete_marker("x")).is_file()                        # still marked
     with pytest.warns(RuntimeWarning, match="incomplete set of `em3d x` outputs .* replacing it"):
         with output_set(out, ["a.json", "b.json"], force=False, kind="x") as d:    # no --force needed
             write_json(d / "a.json", {"run": 2})
