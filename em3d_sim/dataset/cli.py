@@ -45,7 +45,11 @@ def generate_cmd(config: Path | None, out: Path, n: int | None, workers: int | N
 
     if drjit_threads < 1:
         raise InputError(f"must be >= 1, got {drjit_threads}", field="--drjit-threads")
+    if n is not None and n < 1:
+        raise InputError(f"must be >= 1 (the number of samples), got {n}", field="--n")
     cfg = load_config(config, seed=seed, n=n)
+    if cfg.n < 1:
+        raise InputError(f"must be >= 1 (the number of samples), got {cfg.n}", path=config, field="n")
     res = generate(cfg, out, workers=workers, scheduler=scheduler, drjit_threads=drjit_threads, force=force,
                    progress=not quiet)
     click.echo(f"{res.out}: {res.done} made, {res.skipped} already complete, {len(res.failed)} failed "
@@ -92,6 +96,8 @@ def preview_cmd(root: Path, out: Path | None, max_samples: int) -> None:
 
     if max_samples < 1:
         raise InputError(f"must be >= 1, got {max_samples}", field="--max-samples")
+    if not (root / "dataset.json").is_file():
+        raise InputError("is not a dataset folder (no dataset.json: em3d dataset generate makes one)", path=root)
     out = out or root / "preview.png"
     shown = preview_figure(root, out, max_samples=max_samples)
     click.echo(f"{out}: {len(shown)} sample(s)")
