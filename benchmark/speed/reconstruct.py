@@ -9,8 +9,8 @@ method segments sphere and wall and fits n_s on each.
 
 Prints the time of each stage (``ReconstructionResult.timings_s``) for ``--repeat`` warm runs of
 the improved method (best and median; target <= 1.0 s for the whole frame on the project's 2-core
-machines), the paper method once, and the process's peak resident memory (target <= 4 GiB). The
-machine is shared: the load average is printed beside the timings.
+machines), the paper methods ("paper", "paper-text") once each, and the process's peak resident
+memory (target <= 4 GiB). The machine is shared: the load average is printed beside the timings.
 
 The process keeps its freed memory for reuse (:func:`em3d_core.runtime.retain_freed_memory`, as
 ``em3d reconstruct`` does): without it every full-grid temporary starts on fresh pages, whose first
@@ -138,9 +138,11 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
           f"normalized depth error {err:.4%} over {ok.mean():.1%} of the grid")
     out = {"improved_best_s": best, "improved_median_s": med}
     if not args.skip_paper:
-        res = reconstruct(raw, cam, method="paper")
-        print(f"paper run: {_fmt(res.timings_s)}")
-        out["paper_s"] = res.timings_s["total"]
+        # the paper's method as its authors' script runs it (17 x 21 sub-images of 400 px), and its text
+        for method, key in (("paper", "paper_s"), ("paper-text", "paper_text_s")):
+            res = reconstruct(raw, cam, method=method)
+            print(f"{method} run: {_fmt(res.timings_s)}")
+            out[key] = res.timings_s["total"]
     peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
     print(f"peak resident memory {peak_gib:.2f} GiB (target <= 4 GiB; includes the synthesis)")
     out["peak_gib"] = peak_gib
