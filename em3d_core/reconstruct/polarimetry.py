@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
+from scipy import ndimage, signal
 
 from em3d_core import stokes as st
 from em3d_core.camera import Camera, Reconstruction
@@ -45,7 +45,8 @@ def polarization(raw: np.ndarray, camera: Camera, method: str, cfg: Reconstructi
         dolp, aolp = st.dolp(s), st.aolp(s)
         m = cfg.polarimetry.median_size_px
         if m > 1:
-            dolp, aolp = (ndimage.median_filter(a.astype(np.float32), m, mode="constant", cval=0.0) for a in (dolp, aolp))
+            # (signal.medfilt2d: ndimage's values with zeros beyond the edge, in less time), side by side
+            dolp, aolp = map_parallel(lambda a: signal.medfilt2d(a.astype(np.float32), m), [dolp, aolp])
         dolp = dolp.astype(np.float64) - cfg.paper.dolp_dark_offset
         return s[0].astype(np.float64), dolp, aolp.astype(np.float64), 2, sat
     if method == "paper-text":
