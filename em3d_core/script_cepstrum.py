@@ -34,7 +34,7 @@ import numpy as np
 import scipy.fft as sfft
 from scipy import ndimage
 
-__all__ = ["ScriptSpots", "script_hann", "stretch_contrast", "script_cepstra", "two_spot_angles",
+__all__ = ["ScriptSpots", "imgaussfilt", "script_hann", "stretch_contrast", "script_cepstra", "two_spot_angles",
            "script_angles_deg", "to_package_angle_rad", "from_package_angle_rad"]
 
 #: windows per FFT batch (memory: a batch of 400 px windows is ~10 MB per window in complex64)
@@ -59,6 +59,15 @@ class ScriptSpots:
     third: np.ndarray
     du_px: np.ndarray
     dv_px: np.ndarray
+
+
+def imgaussfilt(a: np.ndarray, sigma: tuple[float, ...]) -> np.ndarray:
+    """MATLAB's ``imgaussfilt(a, sigma)`` along the last ``len(sigma)`` axes (earlier axes untouched): a
+    Gaussian of ``sigma`` (rows, cols) cut at ``ceil(2 sigma)`` taps each side (MATLAB's default filter
+    size ``2 ceil(2 sigma) + 1``), edge values replicated."""
+    full = (0.0,) * (a.ndim - len(sigma)) + tuple(float(s) for s in sigma)
+    radius = [int(np.ceil(2 * s)) if s > 0 else 0 for s in full]
+    return ndimage.gaussian_filter(a, full, mode="nearest", radius=radius)
 
 
 def script_hann(n: int) -> np.ndarray:
@@ -97,7 +106,7 @@ def script_cepstra(patches: np.ndarray, *, ring_min_px: float, ring_max_px: floa
     tiny = np.finfo(np.float64).tiny
     cep = sfft.irfft2(np.log(np.maximum(power, tiny)), s=(n, n), workers=workers)
     c = n // 2
-    reach = int(np.ceil(ring_max_px)) + (2 * int(np.ceil(2 * sigma_px)) + 1 if sigma_px > 0 else 1)
+    reach = int(np.ceil(ring_max_px)) + (2 * int(np.ceil(2 * sigma_px)) + 1 if sigma_px > 0 else 1)   # ring + 2 taps
     half = min(c, reach)
     idx = (np.arange(c - half, min(n, c + half + 1)) - c) % n        # the centred crop of the unshifted cepstrum
     cep = np.abs(cep[:, idx][:, :, idx])
@@ -109,7 +118,7 @@ def script_cepstra(patches: np.ndarray, *, ring_min_px: float, ring_max_px: floa
     keep &= ~band[:, None] & ~band[None, :]
     cep *= keep
     if sigma_px > 0:
-        cep = ndimage.gaussian_filter(cep, (0, sigma_px, sigma_px), mode="nearest", truncate=2.0)
+        cep = imgaussfilt(cep, (sigma_px, sigma_px))
     return cep
 
 

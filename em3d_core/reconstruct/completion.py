@@ -106,14 +106,14 @@ def script_complete_segments(seg: Segmentation, cue: DepthCue, rv: np.ndarray, r
     trim_around_mean` by ``ps.trim_deg`` in turn, :func:`~em3d_core.completion.moving_mean_fill` of
     ``ps.fill_cells[0]`` cells along columns and then ``ps.fill_cells[1]`` along rows (``fillmissing``
     with ``movmean``), cells still void set to the mean of the kept ones (the script has none left on
-    its single object), a Gaussian of ``ps.smooth_sigma_cells`` (rows, cols; ``imgaussfilt``: a kernel
-    of ``2 ceil(2 sigma) + 1`` taps, edges replicated), and the calibration's depth of the completed
+    its single object), a Gaussian of ``ps.smooth_sigma_cells`` (rows, cols; :func:`~em3d_core.
+    script_cepstrum.imgaussfilt`), and the calibration's depth of the completed
     angle, interpolated to the working grid as in :func:`complete_segments`.
 
     The script treats one object and its whole crop; on a frame of several segments each segment is
     that object. The completed angle map of the script is the completed depth's through a monotonic
     map, so its gradient's direction (the script's azimuth reference) is the completed depth's."""
-    from em3d_core.script_cepstrum import from_package_angle_rad, to_package_angle_rad
+    from em3d_core.script_cepstrum import from_package_angle_rad, imgaussfilt, to_package_angle_rad
 
     labels = seg.labels
     completed = np.full(labels.shape, np.nan)
@@ -131,7 +131,7 @@ def script_complete_segments(seg: Segmentation, cue: DepthCue, rv: np.ndarray, r
         filled = moving_mean_fill(trimmed, ps.fill_cells[0], axis=0)
         filled = moving_mean_fill(filled, ps.fill_cells[1], axis=1)
         filled = np.where(np.isfinite(filled), filled, np.nanmean(trimmed))
-        smooth = ndimage.gaussian_filter(filled, ps.smooth_sigma_cells, mode="nearest", truncate=2.0)
+        smooth = imgaussfilt(filled, ps.smooth_sigma_cells)
         depth_cells = depth_from_angle(to_package_angle_rad(smooth), cal)
         cells[k] = ScriptCells(trimmed, smooth, depth_cells, np.isfinite(trimmed))
         ok = np.isfinite(depth_cells)

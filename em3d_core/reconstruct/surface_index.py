@@ -24,7 +24,7 @@ from scipy import ndimage
 
 from em3d_core.camera import Camera, Reconstruction
 from em3d_core.continuity import block_mean
-from em3d_core.depth_cue import DepthCue, window_sums
+from em3d_core.depth_cue import DepthCue
 from em3d_core.disambiguation import wrap_angle
 from em3d_core.reconstruct.azimuth import RELIEF_DECISIVE, Azimuth
 from em3d_core.reconstruct.cue import relative_precision
@@ -241,16 +241,21 @@ def script_cell_zeniths(depth_cells: np.ndarray, stride_px: int, camera: Camera)
         return np.arctan(np.hypot(*grads) / footprint)
 
 
-def script_cell_dolp(dolp: np.ndarray, cue: DepthCue, b: int) -> np.ndarray:
-    """The working grid's DoLP averaged over each cue cell's stride x stride tile (gv, gu): the script's
-    ``imresize`` of the DoLP to the cell grid (an area mean where it shrinks). NaN where a tile has none."""
-    side = max(1, int(round(cue.stride_px / b)))
+def script_cell_dolp(dolp: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The working grid's DoLP shrunk to the cue's cell grid ``shape`` (gv, gu) as the script does it,
+    ``imresize(DoP, [fx, fy])``: the WHOLE grid cut into gv x gu tiles, each tile's mean (MATLAB's
+    antialiased bicubic read as an area mean). The tiles are not the windows: the windows' centres
+    span the frame less half a window, the tiles all of it (the script's misregistration, kept).
+    NaN where a tile has no finite DoLP."""
     h, w = dolp.shape
-    sv = np.clip(np.round((cue.centres_v - (b - 1) / 2) / b - side / 2).astype(int), 0, max(0, h - side))
-    su = np.clip(np.round((cue.centres_u - (b - 1) / 2) / b - side / 2).astype(int), 0, max(0, w - side))
+    bv = np.round(np.linspace(0, h, shape[0] + 1)).astype(int)
+    bu = np.round(np.linspace(0, w, shape[1] + 1)).astype(int)
     ok = np.isfinite(dolp)
-    tot = window_sums(np.where(ok, dolp, 0.0), sv, su, min(side, h), width=min(side, w))
-    cnt = window_sums(ok.astype(np.float64), sv, su, min(side, h), width=min(side, w))
+
+    def tiles(a: np.ndarray) -> np.ndarray:
+        return np.add.reduceat(np.add.reduceat(a, bv[:-1], axis=0), bu[:-1], axis=1)
+
+    tot, cnt = tiles(np.where(ok, dolp, 0.0)), tiles(ok.astype(np.float64))
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(cnt > 0, tot / cnt, np.nan)
 
@@ -272,7 +277,7 @@ def script_surface_index(azimuth: Azimuth, labels: np.ndarray, dolp: np.ndarray,
     ``paper.ns_start`` with ``paper.ns_steps``; then the normals. A segment without a confident cell
     keeps ``initial_ns``."""
     ps, sc = cfg.paper, cfg.surface_index
-    d_cells = script_cell_dolp(dolp, cue, b)
+    d_cells = script_cell_dolp(dolp, cue.angle_rad.shape)
     ns: dict[int, float] = {}
     for k in sorted(azimuth.families):
         c = cells.get(k)

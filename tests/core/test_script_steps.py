@@ -75,3 +75,26 @@ def test_cell_zeniths_of_a_plane_are_its_tilt_and_give_its_index_back():
     t = np.full(5, tilt)
     cost = lambda n: abs(float(np.sum(zenith_from_dolp_diffuse(d, n) - t)))
     assert descend_index(cost, 1.05, (0.1, 0.01, 0.001), (10, 20, 20)) == pytest.approx(1.6, abs=1.5e-3)
+
+
+def test_cell_dolp_is_the_mean_of_each_tile_of_the_whole_grid():
+    from em3d_core.reconstruct.surface_index import script_cell_dolp
+
+    d = np.kron(np.array([[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]]), np.ones((10, 7)))     # 20 x 21, tiles 10 x 7
+    d[0, 0] = np.nan                                        # a pixel without a DoLP does not count
+    np.testing.assert_allclose(script_cell_dolp(d, (2, 3)), [[0.1, 0.2, 0.3], [0.4, 0.5, 0.6]])
+    assert np.isnan(script_cell_dolp(np.full((4, 4), np.nan), (1, 1))).all()
+
+
+def test_imgaussfilt_has_matlabs_filter_size_and_sums_to_one():
+    from em3d_core.script_cepstrum import imgaussfilt
+
+    a = np.zeros((41, 41))
+    a[20, 20] = 1.0
+    k = imgaussfilt(a, (4.7, 1.3))
+    rows, cols = np.nonzero(k > 0)
+    assert np.ptp(rows) + 1 == 2 * int(np.ceil(2 * 4.7)) + 1 == 21      # MATLAB: 2 ceil(2 sigma) + 1 taps
+    assert np.ptp(cols) + 1 == 2 * int(np.ceil(2 * 1.3)) + 1 == 7
+    assert np.isclose(k.sum(), 1.0)
+    # replicated edges: a constant map stays constant
+    np.testing.assert_allclose(imgaussfilt(np.full((5, 3), 2.5), (4.7, 1.3)), 2.5)
