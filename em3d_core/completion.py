@@ -207,7 +207,8 @@ def trim_around_mean(values: np.ndarray, limits: tuple[float, ...]) -> np.ndarra
 
 def moving_mean_fill(values: np.ndarray, width: int, *, axis: int = 0) -> np.ndarray:
     """NaN entries of ``values`` replaced by the mean of the finite entries within a moving window of
-    ``width`` along ``axis`` (MATLAB's ``fillmissing(A, 'movmean', width)``: the window is centred, for
+    ``width`` along ``axis``, as in the authors' released script (MATLAB's ``fillmissing(A, 'movmean',
+    width)``: the window is centred, for
     an even ``width`` it reaches ``width / 2`` back and ``width / 2 - 1`` ahead, and it is cut at the
     ends); entries whose window holds no finite value stay NaN; finite entries are kept."""
     a = np.moveaxis(np.array(values, dtype=np.float64), axis, 0)
