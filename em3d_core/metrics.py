@@ -206,6 +206,86 @@ def depth_metrics(z: np.ndarray, z_true: np.ndarray, mask: np.ndarray) -> dict[s
     return out
 
 
+#: half-height of the paper's section band, in rows of a 2 x 2 superpixel grid: the authors' script
+#: averages rows r - 50 .. r + 50 of its final depth (``mean(ABDM(r-50:r+50,:))``, 101 rows)
+PAPER_SECTION_HALF_ROWS = 50
+
+
+@dataclass(frozen=True)
+class PaperSection:
+    """The paper's section metric (:func:`paper_section_error`).
+
+    Attributes
+    ----------
+    error : mean |z_true_section - z_section| / mean z_true_section over the section's columns (the
+        authors' ``meanerror``); NaN where no column has a pixel to average.
+    z_section, z_true_section : (n,) float, metres: the reconstruction's and the truth's depth averaged
+        down each column of the band over the pixels valid in both.
+    cols : (n,) int, the grid columns of the section (those with at least one such pixel).
+    rows : (first, last) grid rows of the band, inclusive ((-1, -1) where there is no object).
+    """
+
+    error: float
+    z_section: np.ndarray
+    z_true_section: np.ndarray
+    cols: np.ndarray
+    rows: tuple[int, int]
+
+
+def paper_section_error(z: np.ndarray, z_true: np.ndarray, mask: np.ndarray, *,
+                        object_id: np.ndarray | None = None,
+                        half_rows: int = PAPER_SECTION_HALF_ROWS) -> PaperSection:
+    """The paper's accuracy figure (its 0.20 %): the error of one horizontal section of the depth.
+
+    The authors' script (``EM3D_experiment.m``, "Depth accuracy") averages its final depth map over
+    101 rows around a chosen row, column by column (``zc = mean(ABDM(r-50:r+50,:))``), and compares that
+    section with the truth's (an analytic cylinder): ``mean(abs(zg - zc)) / mean(zg)``. It chooses the
+    row by hand; here it is the scored object's centroid row, so the metric needs no choice.
+
+    The object is the largest scored one (``object_id`` over ``mask``; without ``object_id`` the
+    mask's pixels are the object). The band is rows ``c - half_rows .. c + half_rows`` about its
+    centroid row ``c`` (rounded), clipped to the rows the object spans: an object shorter than the band
+    gives its whole height. In each column of the band, both depths are averaged over the same pixels,
+    those scored with a finite depth in both maps; columns without one are left out (the script's
+    crop lay wholly on its beaker).
+
+    Parameters
+    ----------
+    z, z_true : (H, W) float, metres (``z`` NaN where the reconstruction has none).
+    mask : (H, W) bool, scored pixels; object_id : (H, W) int or None, truth object per pixel.
+    half_rows : half-height of the band in grid rows (the script's 50 on its 2 x 2 superpixel grid;
+        :func:`score_arrays` scales it to the grid it scores).
+
+    Returns
+    -------
+    :class:`PaperSection`. Invariant to a common scale of both depths and to anything outside the band.
+    """
+    z = np.asarray(z, float)
+    z_true = np.asarray(z_true, float)
+    obj = np.asarray(mask, bool) & np.isfinite(z_true)
+    if object_id is not None and obj.any():
+        ids, counts = np.unique(np.asarray(object_id)[obj], return_counts=True)
+        keep = ids >= 0
+        if keep.any():
+            obj &= np.asarray(object_id) == ids[keep][np.argmax(counts[keep])]
+    empty = PaperSection(float("nan"), np.zeros(0), np.zeros(0), np.zeros(0, dtype=int), (-1, -1))
+    rows = np.nonzero(obj.any(axis=1))[0]
+    if rows.size == 0:
+        return empty
+    centre = int(np.rint(np.nonzero(obj)[0].mean()))
+    r0, r1 = max(centre - int(half_rows), int(rows[0])), min(centre + int(half_rows), int(rows[-1]))
+    band = np.zeros_like(obj)
+    band[r0:r1 + 1] = True
+    ok = obj & band & np.isfinite(z)
+    n = ok.sum(axis=0)
+    cols = np.nonzero(n > 0)[0]
+    if cols.size == 0:
+        return PaperSection(float("nan"), np.zeros(0), np.zeros(0), cols, (r0, r1))
+    zc = np.where(ok, z, 0.0).sum(axis=0)[cols] / n[cols]
+    zg = np.where(ok, z_true, 0.0).sum(axis=0)[cols] / n[cols]
+    return PaperSection(float(np.mean(np.abs(zg - zc)) / np.mean(zg)), zc, zg, cols, (r0, r1))
+
+
 def relief_metrics(z: np.ndarray, z_true: np.ndarray, object_id: np.ndarray, mask: np.ndarray,
                    ids: list[int] | None = None) -> dict[str, Any]:
     """Shape of the depth, its absolute level aside: the relief error of each object and of all.
@@ -549,7 +629,8 @@ def score_arrays(recon: Recon, truth: Truth, *, min_zenith_deg: float = MIN_AZIM
 
     Returns
     -------
-    dict with ``depth`` (:func:`depth_metrics`), ``shape`` (:func:`shape_metrics`), ``normals``
+    dict with ``depth`` (:func:`depth_metrics`, plus ``paper_section_error``: the paper's section
+    metric, :func:`paper_section_error`), ``shape`` (:func:`shape_metrics`), ``normals``
     (:func:`normal_metrics`), ``azimuth``
     (:func:`azimuth_accuracy`), ``objects`` (:func:`object_metrics`), ``material_accuracy`` (share of
     objects with a named material identified correctly), ``boundaries`` (:func:`boundary_metrics`, on the
@@ -562,6 +643,11 @@ def score_arrays(recon: Recon, truth: Truth, *, min_zenith_deg: float = MIN_AZIM
                  "resampled": shape != truth.z.shape},
         "depth": depth_metrics(recon.z, t.z, t.mask),
     }
+    # the script's band is 101 rows of its 2 x 2 superpixel grid: as many sensor rows on this grid
+    binning = truth.z.shape[0] / shape[0]
+    out["depth"]["paper_section_error"] = paper_section_error(
+        recon.z, t.z, t.mask, object_id=t.object_id,
+        half_rows=max(int(round(PAPER_SECTION_HALF_ROWS * 2 / binning)), 0)).error
     err = (None if recon.normals is None
            else normal_errors(recon.normals, t.normals, min_zenith_deg=min_zenith_deg))   # once per score
     out["shape"] = shape_metrics(recon, t, errors=err)

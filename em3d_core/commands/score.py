@@ -17,7 +17,8 @@ def format_metrics(m: dict) -> str:
     d = m["depth"]
     lines = [f"depth: normalized error {100 * as_float(d['normalized_error']):.3f} %  AbsRel {as_float(d['abs_rel']):.5f}  "
              f"RMSE {as_float(d['rmse_mm']):.2f} mm  completeness {100 * as_float(d['completeness']):.1f} % "
-             f"({d['n_valid']}/{d['n_scored']} px)"]
+             f"({d['n_valid']}/{d['n_scored']} px)  paper's section error "
+             f"{100 * as_float(d.get('paper_section_error')):.3f} %"]
     if "shape" in m:
         sh = m["shape"]
         claimed = as_float(sh["azimuth_claimed"])

@@ -11,6 +11,7 @@ from em3d_core.cli import main
 from em3d_core.errors import InputError
 from em3d_core.io import write_exr, write_json
 from em3d_core.metrics import (Recon, Truth, azimuth_accuracy, depth_metrics, flat_metrics, normal_metrics,
+                               paper_section_error,
                                relief_metrics, resample_area, resample_truth, score, score_arrays)
 
 
@@ -461,3 +462,89 @@ def test_em3d_score_reads_the_segment_channel_and_reports_the_boundaries(tmp_pat
     assert "depth discontinuities: precision 100.0 %  recall 100.0 %  F 100.0 %" in res.output
     b = json.loads((rec / "metrics.json").read_text())["boundaries"]
     assert b["f_score"] == 1.0 and b["n_truth_px"] == b["n_detected_px"] == 2 * 18
+
+
+# ------------------------------------------------------------------------------ the paper's section
+def _cylinder_truth(shape=(160, 240), z0=0.62, radius_px=100.0, radius_m=0.035, top=30):
+    """A vertical cylinder (axis along the rows) seen from the front, rows ``top`` down scored.
+
+    Column u lies at x = (u - centre) * radius_m / radius_px; the depth is z0 - sqrt(R^2 - x^2) inside
+    the silhouette, NaN outside it and above ``top``.
+    """
+    u = np.arange(shape[1]) - (shape[1] - 1) / 2
+    x = u * radius_m / radius_px
+    inside = np.abs(x) < radius_m
+    col = np.where(inside, z0 - np.sqrt(np.clip(radius_m ** 2 - x ** 2, 0, None)), np.nan)
+    z = np.repeat(col[None, :], shape[0], axis=0)
+    z[:top] = np.nan
+    return z, np.isfinite(z)
+
+
+def test_paper_section_of_the_truth_itself_and_of_a_plane_at_the_right_depth_is_zero():
+    z_true, mask = _cylinder_truth()
+    assert paper_section_error(z_true, z_true, mask).error == 0.0
+    plane = np.full((50, 80), 0.7)
+    s = paper_section_error(plane.copy(), plane, np.ones(plane.shape, bool))
+    assert s.error == 0.0 and s.rows == (0, 49) and len(s.cols) == 80   # 50 rows: shorter than the band
+
+
+def test_paper_section_of_a_bias_and_of_a_scaled_relief_is_known():
+    z0, r = 0.62, 0.035
+    z_true, mask = _cylinder_truth(z0=z0, radius_m=r, radius_px=100.0)
+    s = paper_section_error(z_true + 0.003, z_true, mask)
+    assert s.error == pytest.approx(0.003 / np.nanmean(z_true[mask]), rel=1e-9)
+    # half the relief: |zc - zg| = sqrt(R^2 - x^2) / 2, whose mean over the silhouette is pi R / 8 and the
+    # truth's mean z0 - pi R / 4 (continuous averages; 199 sampled columns)
+    half = z0 - 0.5 * (z0 - z_true)
+    want = (np.pi * r / 8) / (z0 - np.pi * r / 4)
+    assert paper_section_error(half, z_true, mask).error == pytest.approx(want, rel=2e-3)
+
+
+def test_paper_section_band_is_centred_on_the_object_and_ignores_the_rest():
+    z_true, mask = _cylinder_truth(shape=(300, 240), top=40)      # rows 40..299: centroid row 170
+    z = z_true + 0.002
+    s = paper_section_error(z, z_true, mask)
+    assert s.rows == (120, 220)                                    # 101 rows, as the script's band
+    outside = z.copy()
+    outside[:120] += 0.05                                          # anything outside the band
+    outside[221:] -= 0.05
+    outside[10, 10] = 5.0
+    assert paper_section_error(outside, z_true, mask).error == pytest.approx(s.error, rel=1e-12)
+    inside = z.copy()
+    inside[150, 120] = np.nan                                      # a hole: its column averages the rest
+    assert paper_section_error(inside, z_true, mask).error == pytest.approx(s.error, rel=1e-12)
+    assert paper_section_error(z, z_true, mask, half_rows=10).rows == (160, 180)
+
+
+def test_paper_section_is_invariant_to_scale_and_column_order_and_picks_the_largest_object(rng):
+    z_true, mask = _cylinder_truth()
+    z = z_true * (1 + 0.01 * rng.standard_normal(z_true.shape))
+    s = paper_section_error(z, z_true, mask)
+    assert 0 < s.error < 0.01
+    assert paper_section_error(3 * z, 3 * z_true, mask).error == pytest.approx(s.error, rel=1e-12)
+    perm = rng.permutation(z.shape[1])
+    assert paper_section_error(z[:, perm], z_true[:, perm], mask[:, perm]).error == pytest.approx(s.error,
+                                                                                                   rel=1e-12)
+    # a second, smaller scored object far off in depth takes no part in the section
+    ids = np.where(mask, 0, -1)
+    z2, zt2, m2 = z.copy(), z_true.copy(), mask.copy()
+    z2[:20, :30], zt2[:20, :30], m2[:20, :30], ids[:20, :30] = 0.9, 1.0, True, 1
+    assert paper_section_error(z2, zt2, m2, object_id=ids).error == pytest.approx(s.error, rel=1e-12)
+    nothing = paper_section_error(z, z_true, np.zeros_like(mask))
+    assert np.isnan(nothing.error) and nothing.rows == (-1, -1)
+
+
+def test_score_reports_the_paper_section_error_on_the_superpixel_grid():
+    z_true, mask = _cylinder_truth(shape=(320, 240), top=0)
+    ids = np.where(mask, 0, -1)
+    t = Truth(z=z_true, normals=_tilted_normals(z_true.shape, np.zeros(z_true.shape), np.zeros(z_true.shape)),
+              object_id=ids, mask=mask, objects=[{"id": 0, "name": "cyl", "score": True}])
+    binned = resample_truth(t, (160, 120))
+    m = score_arrays(Recon(z=binned.z + 0.001), t)
+    want = paper_section_error(binned.z + 0.001, binned.z, binned.mask, object_id=binned.object_id)
+    assert want.rows == (30, 130)                                  # 101 superpixel rows about row 79.5 -> 80
+    assert m["depth"]["paper_section_error"] == pytest.approx(want.error, rel=1e-12)
+    assert flat_metrics(m)["depth.paper_section_error"] == m["depth"]["paper_section_error"]
+    full = score_arrays(Recon(z=z_true + 0.001), t)                # a full-resolution grid: 201 rows
+    assert full["depth"]["paper_section_error"] == pytest.approx(0.001 / np.nanmean(
+        z_true[60:261][mask[60:261]]), rel=1e-9)
