@@ -73,20 +73,6 @@ TARGET_DEPTH_REL = 5e-4
 
 
 # ------------------------------------------------------------------------------------ conventions
-def script_angle_deg(angle_rad: np.ndarray | float) -> np.ndarray:
-    """Our DH angle (rad, from +u toward +v, mod pi) in the script's convention, degrees in [0, 180).
-
-    The script's ``rotation_f`` returns ``atan((x2 - x1) / (y2 - y1))`` with x the column and y the row
-    of the two cepstrum peaks, an angle from +v (the row axis) toward +u, folded into [0, 180) by
-    ``if t0 < 0, t0 = t0 + 180``: theirs = 90 deg - ours (mod 180)."""
-    return np.mod(90.0 - np.degrees(np.asarray(angle_rad, float)), 180.0)
-
-
-def our_angle_rad(script_deg: np.ndarray | float) -> np.ndarray:
-    """The script's angle (degrees, from +v toward +u) in our convention: rad in [0, pi) from +u toward +v."""
-    return np.radians(np.mod(90.0 - np.asarray(script_deg, float), 180.0))
-
-
 def angle_difference_deg(a_deg: np.ndarray, b_deg: np.ndarray) -> np.ndarray:
     """a - b for angles known mod 180 degrees, in [-90, 90)."""
     return np.mod(np.asarray(a_deg, float) - np.asarray(b_deg, float) + 90.0, 180.0) - 90.0
@@ -98,28 +84,6 @@ def to_8bit(raw: np.ndarray, max_count: int) -> np.ndarray:
     counts x 255 / max_count, rounded to the nearest and clipped to 0..255: the scaling the core assumes
     for an 8-bit frame of a deeper sensor (:func:`em3d_core.polarimetry.dark_level`)."""
     return np.clip(np.rint(np.asarray(raw, float) * (255.0 / max_count)), 0, 255).astype(np.uint8)
-
-
-def movmean_fill(a: np.ndarray, k: int) -> np.ndarray:
-    """MATLAB's ``fillmissing(A, 'movmean', k)`` along the first dimension (the reference of the shim).
-
-    Each NaN becomes the mean of the non-NaN entries of the ORIGINAL column in the window of ``k``
-    entries about it, truncated at the ends: ``floor(k/2)`` before, ``k - 1 - floor(k/2)`` after (an even
-    window is centred between the entry and the one before, as MATLAB's movmean); a NaN with no
-    such entry stays NaN."""
-    a = np.asarray(a, float)
-    out = a.copy()
-    before, after = k // 2, k - 1 - k // 2
-    n = a.shape[0]
-    for i in range(n):
-        lo, hi = max(0, i - before), min(n, i + after + 1)
-        win = a[lo:hi]
-        ok = np.isfinite(win)
-        cnt = ok.sum(axis=0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mean = np.where(cnt > 0, np.where(ok, win, 0.0).sum(axis=0) / np.maximum(cnt, 1), np.nan)
-        out[i] = np.where(np.isnan(a[i]), mean, a[i])
-    return out
 
 
 # ------------------------------------------------------------------------------------- geometry
@@ -207,7 +171,8 @@ class CameraConstants:
     """Our camera's constants for the patched script.
 
     a_rad, b_rad_m : the calibration ``angle = a - b / z`` (our angle convention); lo_rad, hi_rad : its
-    table's unwrapped span. step_rad : the angle one cue stride subtends (stride x pitch / image
+    table's unwrapped span; lobe_separation_px : the calibration's (the script's ``dp = 32``, the
+    centre of its cepstrum ring of 0.7 .. 1.3 dp). step_rad : the angle one cue stride subtends (stride x pitch / image
     distance); superpixel_rad : the angle of one 2 x 2 superpixel (2 x pitch / image distance)."""
 
     a_rad: float
@@ -216,6 +181,7 @@ class CameraConstants:
     hi_rad: float
     step_rad: float
     superpixel_rad: float
+    lobe_separation_px: float
 
 
 @dataclass(frozen=True)
@@ -361,6 +327,8 @@ def patch_script(text: str, s: PatchSettings) -> PatchedScript:
     sub("pb = 290;", f"pb = {g.pb};", "cue crop column offset")
     sub(r"^([ \t]*)oar = [^\n]*$", r"\1oar = 0;   % EM3D study: no field-dependent rotation in the simulated PSF",
         "distortion term", regex=True)
+    sub("dp = 32*mr;", f"dp = {c.lobe_separation_px!r}*mr;   % EM3D study: the calibration's lobe separation",
+        "lobe separation")
     sub("DEDH = 9600./(-anglec+220);", "DEDH = em3d_depth_cm(anglec);", "angle to depth (raw)")
     sub("DEDH = 9600./(-anglecf+220);", "DEDH = em3d_depth_cm(anglecf);", "angle to depth (completed)")
     sub("PHIDH = imresize(PHIDH,[LA/RR/2-350,LB/RR/2-280],'bilinear');",
@@ -465,6 +433,41 @@ def depth_agreement(theirs_cm: np.ndarray, ours_cm: np.ndarray) -> dict[str, Any
             "within_target": float(np.mean(np.abs(d) / a[ok] <= TARGET_DEPTH_REL))}
 
 
+#: candidate maps from the script's angle (degrees) to ours (degrees), for :func:`convention_check`
+CONVENTIONS = {"ours = 90 - theirs": lambda t: 90.0 - t, "ours = theirs": lambda t: t,
+               "ours = theirs - 90": lambda t: t - 90.0, "ours = -theirs": lambda t: -t}
+
+
+def window_truth_depth(z_true: np.ndarray, geometry: ScriptGeometry) -> np.ndarray:
+    """The truth's mean depth (m) over each of the script's windows (frame-resolution truth, NaN-free
+    pixels only), on its window grid."""
+    v0 = geometry.cue.row0 + SCRIPT_STRIDE_PX * np.arange(geometry.window_rows)
+    u0 = geometry.cue.col0 + SCRIPT_STRIDE_PX * np.arange(geometry.window_cols)
+    out = np.full((v0.size, u0.size), np.nan)
+    for i, v in enumerate(v0):
+        for j, u in enumerate(u0):
+            w = z_true[v:v + SCRIPT_WINDOW_PX, u:u + SCRIPT_WINDOW_PX]
+            ok = np.isfinite(w)
+            if ok.any():
+                out[i, j] = float(w[ok].mean())
+    return out
+
+
+def convention_check(script_deg: np.ndarray, z_window: np.ndarray, cal) -> dict[str, float]:
+    """Median |z - z_true| / z_true of the script's per-window angles read through our calibration
+    under each candidate convention (:data:`CONVENTIONS`): the right one reads the simulated frame's
+    depth, the others do not (or read none: NaN where every angle leaves the calibrated span)."""
+    from em3d_core.camera import depth_from_angle
+
+    ok = np.isfinite(script_deg) & np.isfinite(z_window)
+    out = {}
+    for name, f in CONVENTIONS.items():
+        z = depth_from_angle(np.radians(np.mod(f(script_deg[ok]), 180.0)), cal)
+        rel = np.abs(z - z_window[ok]) / z_window[ok]
+        out[name] = float(np.nanmedian(rel)) if np.isfinite(rel).any() else float("nan")
+    return out
+
+
 def bin2(a: np.ndarray) -> np.ndarray:
     """2 x 2 block means (the superpixel grid) of a full-resolution map."""
     h, w = a.shape[0] // 2 * 2, a.shape[1] // 2 * 2
@@ -490,7 +493,8 @@ def camera_constants(camera) -> CameraConstants:
     img = camera.optics.image_distance_m
     pitch = camera.sensor.pixel_pitch_m
     return CameraConstants(a_rad=float(cal.a_rad), b_rad_m=float(cal.b_rad_m), lo_rad=lo, hi_rad=hi,
-                           step_rad=SCRIPT_STRIDE_PX * pitch / img, superpixel_rad=2 * pitch / img)
+                           step_rad=SCRIPT_STRIDE_PX * pitch / img, superpixel_rad=2 * pitch / img,
+                           lobe_separation_px=float(cal.lobe_separation_px))
 
 
 def paper_camera(camera):
@@ -518,7 +522,8 @@ def our_stages(result, geometry: ScriptGeometry) -> dict[str, Any]:
         out["anglec"] = np.asarray(maps["script_angle_trimmed_deg"], float)[pick]
         out["anglecf"] = np.asarray(maps["script_angle_completed_deg"], float)[pick]
     else:   # main's paper method: the cepstrum's angle, NaN where its confidence test rejected the window
-        ang = script_angle_deg(cue.angle_rad)
+        from em3d_core.script_cepstrum import from_package_angle_rad
+        ang = from_package_angle_rad(cue.angle_rad)
         out["angle"] = np.where(np.isfinite(cue.depth_m), ang, np.nan)[pick]
     depth = np.asarray(result.depth, float) * 100.0
     if result.binning == 1:
@@ -648,6 +653,9 @@ def run_study(script_dir: Path, out: Path, *, scene: str, roi: tuple[int, int, i
         stages[k] = angle_agreement(theirs[k], ours[k]) if k in ours else {"ours": "no such stage in this method"}
     stages["n_s"] = {"theirs": theirs["n2"], "ours": ours["n_s"], "difference": ours["n_s"] - theirs["n2"]}
     stages["depth"] = depth_agreement(theirs["ABDM"], ours["depth_cm"])
+    z_win = window_truth_depth(truth.z, geometry)
+    stages["convention"] = {"median_rel_depth_error": convention_check(theirs["angle"], z_win, camera.calibration),
+                            "windows": int(np.isfinite(theirs["angle"]).sum())}
     ours_m = ours["depth_cm"] / 100.0
     sec_ours = paper_section_error(ours_m, zt, mt, object_id=ids)
     sec_theirs = paper_section_error(theirs["ABDM"] / 100.0, zt, mt, object_id=ids)
@@ -716,6 +724,10 @@ def format_report(d: dict[str, Any]) -> str:
                      f"{_f(100 * dp.get('within_target', float('nan')), '.0f')} % (<= {100 * TARGET_DEPTH_REL:g} %) |")
     else:
         lines.append(f"| `ABDM` depth | {dp.get('error')} | | | |")
+    conv = s["convention"]["median_rel_depth_error"]
+    lines += ["", f"Angle convention, checked on the frame: the script's per-window angles ({s['convention']['windows']} "
+              "windows) read through our calibration under each candidate map, median |z - z_true| / z_true: "
+              + "; ".join(f"{k}: {_f(100 * v, '.2f')} %" for k, v in conv.items()) + "."]
     sec = s["section"]
     t = d["timings_s"]
     lines += ["",
