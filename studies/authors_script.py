@@ -196,6 +196,11 @@ class PatchSettings:
     save_file: str
     their_dir: str
     shim_dir: str
+    #: the angle map's gradient as the azimuth reference: the script takes ``diff(anglecf)``, right where
+    #: its angle rises with depth (its calibration 9600 / (220 - angle)); with ours it falls, and the
+    #: reference points the other way. True: ``diff(sign * anglecf)`` with sign that of d z / d angle
+    #: (the depth gradient's direction, as our paper method takes it); False: the script's literal one
+    depth_signed_gradient: bool = True
 
 
 @dataclass(frozen=True)
@@ -340,6 +345,12 @@ def patch_script(text: str, s: PatchSettings) -> PatchedScript:
     sub("ABDM = (z-mean(mean(z)))/dx/PFOV/fx+AVD2;",
         f"ABDM = (z-mean(mean(z)))/dx*{c.superpixel_rad!r}*AVD2+AVD2;   % EM3D study: Eq. S23, footprint at AVD2",
         "relief to absolute depth")
+    if s.depth_signed_gradient:
+        sign = -1 if c.b_rad_m > 0 else 1        # script angle = 90 deg - (a - b / z): d angle / d z = -b / z^2
+        sub("depthgy = diff(anglecf);", f"depthgy = diff({sign}*anglecf);   % EM3D study: along the depth's gradient",
+            "azimuth reference rows")
+        sub("depthgx = diff(anglecf.').';", f"depthgx = diff({sign}*anglecf.').';   % EM3D study: along the depth's gradient",
+            "azimuth reference columns")
     r0, r1 = s.section_rows
     sub("zc = mean(ABDM(LB/4-50:LB/4+50,:));", f"zc = mean(ABDM({r0 + 1}:{r1 + 1},:));", "section rows")
     sub(r"^for i = 1:520\b.*?^end\b[^\n]*$", f'load("{s.truth_file}");   % EM3D study: zg, the truth\'s section (cm)',
@@ -474,6 +485,126 @@ def bin2(a: np.ndarray) -> np.ndarray:
     return a[:h, :w].reshape(h // 2, 2, w // 2, 2).mean(axis=(1, 3))
 
 
+# ---------------------------------------------------------------------------------- diagnostics
+#: the index grid on which the script's own cost is evaluated (every value its 0.1/0.01/0.001 search can reach)
+NS_GRID = np.round(np.arange(0.8, 3.2005, 0.001), 3)
+
+
+def column_mean_trim(values: np.ndarray, limits: tuple[float, ...]) -> np.ndarray:
+    """The script's outlier removal as it computes its centre: ``nanmean(nanmean(A))``, the mean of
+    the column means (each column weighs the same whatever its count), not the mean of all entries."""
+    out = np.array(values, dtype=np.float64)
+    for lim in limits:
+        ok = np.isfinite(out)
+        cols = ok.any(axis=0)
+        if not cols.any():
+            break
+        centre = float(np.mean([out[ok[:, j], j].mean() for j in np.nonzero(cols)[0]]))
+        out[ok & (np.abs(out - centre) > lim)] = np.nan
+    return out
+
+
+def cost_snippet(intermediates: str, their_dir: str, out_file: str) -> str:
+    """An Octave snippet: the script's own index cost ``abs(sum(sum((abs(theta_cal_fun(doplr, n)) - GABD)
+    .* CM)))`` at every n of :data:`NS_GRID`, from its saved intermediates, through its unmodified
+    ``theta_cal_fun``."""
+    return (f'addpath("{their_dir}");\nload("{intermediates}");\n'
+            f"ns = [{' '.join(f'{v:.3f}' for v in NS_GRID)}];\ncost = zeros(size(ns));\n"
+            "for k = 1:numel(ns)\n  cost(k) = abs(sum(sum((abs(theta_cal_fun(doplr, ns(k))) - GABD) .* CM)));\nend\n"
+            f'save("-v7", "{out_file}", "ns", "cost");\n')
+
+
+def grid_cost(grid: np.ndarray, cost: np.ndarray):
+    """A cost function of the index read off a table on :data:`NS_GRID` (the search only reaches its values)."""
+    table = {round(float(n), 3): float(c) for n, c in zip(grid, cost)}
+
+    def f(n: float) -> float:
+        return table[round(float(n), 3)]
+    return f
+
+
+def diagnose(theirs: dict[str, Any], ours, camera, script_cost: np.ndarray | None) -> dict[str, Any]:
+    """Where the script and our method part, stage by stage, on the script's own intermediates: each of
+    our steps fed the script's input to that step, so that each difference is measured alone."""
+    from em3d_core.completion import moving_mean_fill, trim_around_mean
+    from em3d_core.reconstruct.surface_index import _zeniths, script_cell_zeniths
+    from em3d_core.surface_index import descend_index
+    from scipy import ndimage
+
+    ps = camera.reconstruction.paper
+    out: dict[str, Any] = {}
+    angle, anglec, anglecf = theirs["angle"], theirs["anglec"], theirs["anglecf"]
+    # outlier removal: the centre (mean of all kept entries, ours; mean of the column means, the script's)
+    mine = trim_around_mean(angle, ps.trim_deg)
+    col = column_mean_trim(angle, ps.trim_deg)
+    kept = lambda a: np.isfinite(a)      # noqa: E731
+    out["trim"] = {"cells_differing_ours": int((kept(mine) != kept(anglec)).sum()),
+                   "cells_differing_column_means": int((kept(col) != kept(anglec)).sum()),
+                   "kept_script": int(kept(anglec).sum())}
+    # completion: the fill (45 along columns, 6 along rows) and the Gaussian (19 taps for sigma 4.7 with
+    # truncate = 2, MATLAB's 2 ceil(2 sigma) + 1 = 21)
+    filled = moving_mean_fill(moving_mean_fill(anglec, ps.fill_cells[0], axis=0), ps.fill_cells[1], axis=1)
+    if not np.isfinite(filled).all():
+        filled = np.where(np.isfinite(filled), filled, np.nanmean(anglec))
+    ours_smooth = ndimage.gaussian_filter(filled, ps.smooth_sigma_cells, mode="nearest", truncate=2.0)
+    radius = [int(np.ceil(2 * s)) for s in ps.smooth_sigma_cells]
+    matlab_smooth = ndimage.gaussian_filter(filled, ps.smooth_sigma_cells, mode="nearest", radius=radius)
+    out["completion"] = {"fill_vs_shim_max_deg": float(np.nanmax(np.abs(filled - theirs["em3d_fill_shim"]))),
+                         "statistics_fillmissing_vs_shim_max_deg": float(np.nanmax(np.abs(
+                             theirs["em3d_fill_statistics"] - theirs["em3d_fill_shim"]))),
+                         "gaussian_truncate2_vs_script_max_deg": float(np.max(np.abs(ours_smooth - anglecf))),
+                         "gaussian_matlab_size_vs_script_max_deg": float(np.max(np.abs(matlab_smooth - anglecf))),
+                         "taps_ours": [2 * int(2 * s + 0.5) + 1 for s in ps.smooth_sigma_cells],
+                         "taps_matlab": [2 * r + 1 for r in radius]}
+    # level: AVD2, the mean completed depth over the confident cells
+    dedh, cm = theirs["DEDH"], theirs["CM"] > 0
+    col_means = [dedh[cm[:, j], j].mean() for j in range(dedh.shape[1]) if cm[:, j].any()]
+    out["level"] = {"script_AVD2_cm": theirs["AVD2"], "column_means_cm": float(np.mean(col_means)),
+                    "all_cells_mean_cm": float(dedh[cm].mean()),
+                    "difference_rel": float(dedh[cm].mean() / theirs["AVD2"] - 1.0)}
+    # zeniths from the completed depth: the script's |grad| x pw (a slope used as an angle, from forward
+    # differences resized back onto the cells) against ours (arctan of central differences)
+    theta_ours = script_cell_zeniths(dedh / 100.0, SCRIPT_STRIDE_PX, camera)
+    g = theirs["GABD"]
+    out["zenith"] = {"script_GABD_median": float(np.median(g[cm])), "ours_median_rad": float(np.median(theta_ours[cm])),
+                     "arctan_script_GABD_median_rad": float(np.median(np.arctan(g[cm])))}
+    # the index: the search on the script's cost reproduces n2; then ours on the script's cell inputs
+    d = np.clip(theirs["doplr"][cm], 0.0, 1.0)
+    steps, counts = ps.ns_steps, ps.ns_step_counts
+    ns: dict[str, float] = {"script_n2": theirs["n2"]}
+    if script_cost is not None:
+        ns["search_on_script_cost"] = descend_index(grid_cost(NS_GRID, script_cost), ps.ns_start, steps, counts)
+        mine_cost = np.array([abs(float(np.sum(_zeniths(d, n) - g[cm]))) for n in NS_GRID])
+        differ = np.abs(mine_cost - script_cost) > 1e-6 * np.maximum(1.0, script_cost)
+        ns["cost_differs_below_n"] = float(NS_GRID[differ].max()) if differ.any() else float("nan")
+    ns["ours_cost_script_inputs"] = descend_index(lambda n: abs(float(np.sum(_zeniths(d, n) - g[cm]))),
+                                                  ps.ns_start, steps, counts)
+    ns["ours_cost_arctan_slopes"] = descend_index(lambda n: abs(float(np.sum(_zeniths(d, n) - np.arctan(g[cm])))),
+                                                  ps.ns_start, steps, counts)
+    ns["ours_cost_our_zeniths"] = descend_index(lambda n: abs(float(np.sum(_zeniths(d, n) - theta_ours[cm]))),
+                                                ps.ns_start, steps, counts)
+    out["n_s"] = ns
+    if ours is not None and "dolp" in ours.maps and ours.binning == 2 and ours.maps["dolp"].shape == theirs["DoP"].shape:
+        from em3d_core.reconstruct.surface_index import script_cell_dolp
+        dolp = np.asarray(ours.maps["dolp"], float)
+        both = np.isfinite(dolp) & np.isfinite(theirs["DoP"])
+        cells_theirs_dop = script_cell_dolp(theirs["DoP"], ours.cue, 2)
+        cells_ours = script_cell_dolp(dolp, ours.cue, 2)
+        if cells_ours.shape == theirs["doplr"].shape:
+            tile = cells_theirs_dop[cm]
+            ns["ours_cost_tile_mean_of_script_DoP"] = descend_index(
+                lambda n: abs(float(np.sum(_zeniths(np.clip(tile, 0, 1), n) - g[cm]))), ps.ns_start, steps, counts)
+            ns["ours_cost_our_cells"] = descend_index(
+                lambda n: abs(float(np.sum(_zeniths(np.clip(cells_ours[cm], 0, 1), n) - theta_ours[cm]))),
+                ps.ns_start, steps, counts)
+            out["dolp"] = {"map_median_abs_diff": float(np.median(np.abs(dolp[both] - theirs["DoP"][both]))),
+                           "map_median_script": float(np.median(theirs["DoP"][both])),
+                           "cells_tile_mean_of_script_DoP_vs_doplr_median_abs": float(np.nanmedian(np.abs(
+                               cells_theirs_dop - theirs["doplr"]))),
+                           "cells_ours_vs_doplr_median_abs": float(np.nanmedian(np.abs(cells_ours - theirs["doplr"])))}
+    return out
+
+
 # ---------------------------------------------------------------------------------------- study
 def simulate(scene: str, roi: tuple[int, int, int, int], spp: int) -> tuple[Path, bool, float]:
     """The frame through the benchmark's simulation cache: (folder, cached, seconds)."""
@@ -573,7 +704,8 @@ def write_figure(path: Path, theirs: dict[str, Any], ours: dict[str, Any], secti
 
 
 def run_study(script_dir: Path, out: Path, *, scene: str, roi: tuple[int, int, int, int], spp: int,
-              method: str, timeout_s: float, reuse_octave: bool = False) -> dict[str, Any]:
+              method: str, timeout_s: float, reuse_octave: bool = False,
+              literal_gradient: bool = False) -> dict[str, Any]:
     """The whole study (module docstring); returns the JSON it writes. With ``reuse_octave`` an
     earlier run's intermediates in ``out/octave`` are read instead of running Octave again, where the
     patched script is byte-identical to the one that made them (same frame, crops and constants)."""
@@ -621,7 +753,8 @@ def run_study(script_dir: Path, out: Path, *, scene: str, roi: tuple[int, int, i
     settings = PatchSettings(frame_file=str(frame_file.resolve()), geometry=geometry, camera=camera_constants(camera),
                              section_rows=(r0, r1), truth_file=str(truth_file.resolve()),
                              save_file=str((oct_dir / "intermediates.mat").resolve()),
-                             their_dir=str(script_dir.resolve()), shim_dir=str(shim_dir.resolve()))
+                             their_dir=str(script_dir.resolve()), shim_dir=str(shim_dir.resolve()),
+                             depth_signed_gradient=not literal_gradient)
     patched = patch_script(text, settings)
     script_file = oct_dir / "em3d_experiment_patched.m"
     same = script_file.is_file() and script_file.read_text() == patched.script
@@ -639,6 +772,12 @@ def run_study(script_dir: Path, out: Path, *, scene: str, roi: tuple[int, int, i
         (oct_dir / "octave.log").write_text(log)
         write_json(timing, {"octave_wall_s": wall_octave})
     theirs = load_intermediates(oct_dir / "intermediates.mat")
+    cost_file = oct_dir / "script_cost.mat"
+    (oct_dir / "script_cost.m").write_text(cost_snippet(str((oct_dir / "intermediates.mat").resolve()),
+                                                        str(script_dir.resolve()), str(cost_file.resolve())))
+    run_octave(exe, oct_dir, "script_cost.m", timeout_s=timeout_s)
+    from scipy.io import loadmat
+    script_cost = np.asarray(loadmat(str(cost_file))["cost"], float).ravel()
     if theirs["em3d_frame_sum"] != float(frame.astype(np.int64).sum()):
         raise RuntimeError("Octave read another frame than the one written")
 
@@ -653,6 +792,7 @@ def run_study(script_dir: Path, out: Path, *, scene: str, roi: tuple[int, int, i
         stages[k] = angle_agreement(theirs[k], ours[k]) if k in ours else {"ours": "no such stage in this method"}
     stages["n_s"] = {"theirs": theirs["n2"], "ours": ours["n_s"], "difference": ours["n_s"] - theirs["n2"]}
     stages["depth"] = depth_agreement(theirs["ABDM"], ours["depth_cm"])
+    stages["diagnosis"] = diagnose(theirs, result, cam, script_cost)
     z_win = window_truth_depth(truth.z, geometry)
     stages["convention"] = {"median_rel_depth_error": convention_check(theirs["angle"], z_win, camera.calibration),
                             "windows": int(np.isfinite(theirs["angle"]).sum())}
@@ -676,7 +816,8 @@ def run_study(script_dir: Path, out: Path, *, scene: str, roi: tuple[int, int, i
             "stages": stages, "timings_s": {"octave_wall": wall_octave, "octave_script": theirs["em3d_elapsed_s"],
                                             "ours_reconstruct_wall": wall_ours, "ours_stages": result.timings_s},
             "targets": {"angle_deg": TARGET_ANGLE_DEG, "n_s": TARGET_NS, "depth_rel": TARGET_DEPTH_REL},
-            "paper_settings": bool(hasattr(camera.reconstruction, "paper"))}
+            "paper_settings": bool(hasattr(camera.reconstruction, "paper")),
+            "azimuth_reference": "literal diff(anglecf)" if literal_gradient else "along the depth's gradient"}
     write_json(out / "authors_script.json", data)
     (out / "report.md").write_text(format_report(data))
     return data
@@ -704,7 +845,8 @@ def format_report(d: dict[str, Any]) -> str:
         f"Our method: `{d['method']}`" + ("" if d["paper_settings"] else
                                           " (main's paper method before the script-following one; cue windows set to "
                                           "the script's 400 / 100 px)") +
-        f"; its window grid is off the script's by {_f(g['our_grid_offset_px'], '.1f')} px.", "",
+        f"; its window grid is off the script's by {_f(g['our_grid_offset_px'], '.1f')} px. The script's azimuth "
+        f"reference: {d.get('azimuth_reference')}.", "",
         "| stage | windows (both / only script / only ours) | max abs diff | mean abs diff | within target |",
         "| --- | --- | --- | --- | --- |"]
     for k in ("angle", "anglec", "anglecf"):
@@ -728,6 +870,41 @@ def format_report(d: dict[str, Any]) -> str:
     lines += ["", f"Angle convention, checked on the frame: the script's per-window angles ({s['convention']['windows']} "
               "windows) read through our calibration under each candidate map, median |z - z_true| / z_true: "
               + "; ".join(f"{k}: {_f(100 * v, '.2f')} %" for k, v in conv.items()) + "."]
+    dg = s.get("diagnosis")
+    if dg:
+        c, lv, z, ns = dg["completion"], dg["level"], dg["zenith"], dg["n_s"]
+        lines += ["", "Each of our steps fed the script's own input to that step (its intermediates):", "",
+                  f"- outlier removal (12 then 8 deg about the mean): cells kept differently from the script's "
+                  f"`anglec` by our mean of all kept angles: {dg['trim']['cells_differing_ours']}, by the mean of the "
+                  f"column means (the script's `nanmean(nanmean(anglec))`): {dg['trim']['cells_differing_column_means']} "
+                  f"(of {dg['trim']['kept_script']} kept);",
+                  f"- fill: our moving-mean fill against the shim {_f(c['fill_vs_shim_max_deg'], '.2g')} deg; "
+                  f"octave-statistics' own `fillmissing` against the shim {_f(c['statistics_fillmissing_vs_shim_max_deg'], '.2g')} deg;",
+                  f"- Gaussian of the filled angles: ours ({c['taps_ours']} taps: truncate = 2) against the script's "
+                  f"`anglecf` {_f(c['gaussian_truncate2_vs_script_max_deg'], '.2g')} deg at most; with MATLAB's "
+                  f"{c['taps_matlab']} taps {_f(c['gaussian_matlab_size_vs_script_max_deg'], '.2g')} deg;",
+                  f"- level `AVD2`: the script's mean of the column means {_f(lv['script_AVD2_cm'], '.4f')} cm, the mean "
+                  f"over all confident cells {_f(lv['all_cells_mean_cm'], '.4f')} cm ({_f(1e6 * lv['difference_rel'], '.1f')} ppm);",
+                  f"- depth zeniths on the cells: the script's slope |grad z| x pw used as an angle (median "
+                  f"{_f(z['script_GABD_median'], '.4f')}), its arctan {_f(z['arctan_script_GABD_median_rad'], '.4f')} rad, ours "
+                  f"(arctan of central differences at each cell's footprint) {_f(z['ours_median_rad'], '.4f')} rad;",
+                  f"- index: the script's `n2` {_f(ns['script_n2'], '.4f')}; our search on the script's own cost (Octave, "
+                  f"its `theta_cal_fun`) {_f(ns.get('search_on_script_cost'), '.4f')}; our cost on the script's cell DoLP and "
+                  f"slopes {_f(ns['ours_cost_script_inputs'], '.4f')} (the costs differ only below n = "
+                  f"{_f(ns.get('cost_differs_below_n'), '.3f')}), with arctan of the slopes {_f(ns['ours_cost_arctan_slopes'], '.4f')}, "
+                  f"with our zeniths of the script's completed depth {_f(ns['ours_cost_our_zeniths'], '.4f')}."]
+        if "ours_cost_tile_mean_of_script_DoP" in ns:
+            lines.append(f"- index from cell DoLP as we take it (tile means at the window centres) of the script's `DoP`, "
+                         f"with the script's slopes: {_f(ns['ours_cost_tile_mean_of_script_DoP'], '.4f')}; ours from our "
+                         f"cells throughout (our DoLP, our zeniths of the script's completed depth): "
+                         f"{_f(ns['ours_cost_our_cells'], '.4f')}.")
+        if "dolp" in dg:
+            dl = dg["dolp"]
+            lines.append(f"- DoLP: ours against the script's `DoP` on the superpixel grid, median |diff| "
+                         f"{_f(dl['map_median_abs_diff'], '.4f')} (its median {_f(dl['map_median_script'], '.4f')}); on the cells, "
+                         f"our tile means of the script's `DoP` against its `doplr` (`imresize` to the cell grid) "
+                         f"{_f(dl['cells_tile_mean_of_script_DoP_vs_doplr_median_abs'], '.4f')}, ours against `doplr` "
+                         f"{_f(dl['cells_ours_vs_doplr_median_abs'], '.4f')}.")
     sec = s["section"]
     t = d["timings_s"]
     lines += ["",
@@ -760,6 +937,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--method", default="paper", help="our method to compare (default paper)")
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds Octave may run (default 3600)")
     ap.add_argument("--force", action="store_true", help="overwrite an earlier study in --out")
+    ap.add_argument("--literal-gradient", action="store_true",
+                    help="keep the script's azimuth reference diff(anglecf) as it is (it points against the depth's "
+                         "gradient where the angle falls with depth, as with our camera); default: along the depth's")
     ap.add_argument("--reuse-octave", action="store_true",
                     help="with --force: reuse the script's intermediates of an earlier run in --out where the "
                          "patched script is the same (Octave runs for minutes); our method runs again")
@@ -772,7 +952,8 @@ def main(argv: list[str] | None = None) -> int:
             raise InputError(f"holds no {SCRIPT_NAME}", path=args.script_dir, field="--script-dir")
         out = prepare_out_dir(args.out, list(OUTPUTS), force=args.force)
         data = run_study(args.script_dir, out, scene=args.scene, roi=args.roi, spp=args.spp, method=args.method,
-                         timeout_s=args.timeout, reuse_octave=args.reuse_octave)
+                         timeout_s=args.timeout, reuse_octave=args.reuse_octave,
+                         literal_gradient=args.literal_gradient)
     except InputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -32,7 +32,7 @@ def _anchors() -> str:
              "LA = 2000;", "pa = 00;", "LB = 1600;", "pb = 290;", "        dp = 32*mr;",
              "        oar = abs(i-rx/1.6)*3;         %distortion", "DEDH = 9600./(-anglec+220);",
              "PHIDH = imresize(PHIDH,[LA/RR/2-350,LB/RR/2-280],'bilinear');", "for i = 1:LA/RR/2-350",
-             "for j = 1:LB/RR/2-280", "DEDH = 9600./(-anglecf+220);", "pw = AVD/PFOV/fx;",
+             "for j = 1:LB/RR/2-280", "depthgy = diff(anglecf);", "depthgx = diff(anglecf.').';", "DEDH = 9600./(-anglecf+220);", "pw = AVD/PFOV/fx;",
              "ABDM = (z-mean(mean(z)))/dx/PFOV/fx+AVD2;", "zc = mean(ABDM(LB/4-50:LB/4+50,:));",
              "for i = 1:520", "    zg(i) = -sqrt(1-((i-pc)/pr).^2)+62.16;      %ground truth", "end   ",
              "meanerror = mean(abs(zg-zc))/mean(zg);", " %%", " function [T,PHI,DoP] = T_PHI_DoP(orial_pic)",
@@ -64,7 +64,10 @@ def test_the_patch_replaces_every_anchor_and_moves_the_local_function_out():
     assert s.index('addpath("/o/shims")') > s.index('addpath("/their")') > s.index("close all; clear;")
     tail = s[s.index("save("):]
     assert all(f"'{v}'" in tail for v in SAVED)
-    assert len(p.changes) == 18 and {f"{n}.m" for n in NO_OPS} <= set(p.shims)
+    assert "depthgy = diff(-1*anglecf);" in s and "depthgx = diff(-1*anglecf.').';" in s   # d angle / d z < 0
+    assert len(p.changes) == 20 and {f"{n}.m" for n in NO_OPS} <= set(p.shims)
+    literal = patch_script(_anchors(), dataclasses.replace(_settings(), depth_signed_gradient=False))
+    assert len(literal.changes) == 18 and "depthgy = diff(anglecf);" in literal.script
 
 
 def test_the_patch_refuses_a_changed_script():
@@ -89,7 +92,7 @@ def test_the_patch_fits_the_authors_script():
         text = subprocess.run(["git", "-C", str(MIRROR), "show", "HEAD:EM3D_experiment.m"], capture_output=True,
                               text=True, check=True).stdout
     p = patch_script(text, _settings())
-    assert len(p.changes) == 18 and set(p.functions) == {"T_PHI_DoP.m"}
+    assert len(p.changes) == 20 and set(p.functions) == {"T_PHI_DoP.m"}
 
 
 def test_the_geometry_reproduces_the_scripts_own_constants_and_checks_ours():
