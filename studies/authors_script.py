@@ -602,6 +602,21 @@ def diagnose(theirs: dict[str, Any], ours, camera, script_cost: np.ndarray | Non
                            "cells_tile_mean_of_script_DoP_vs_doplr_median_abs": float(np.nanmedian(np.abs(
                                cells_theirs_dop - theirs["doplr"]))),
                            "cells_ours_vs_doplr_median_abs": float(np.nanmedian(np.abs(cells_ours - theirs["doplr"])))}
+    if ours is not None and ours.maps.get("phi") is not None and ours.maps["phi"].shape == theirs["PHIC"].shape:
+        # the script's normals: (tan(theta) cos(-PHIC), tan(theta) sin(-PHIC)), so its azimuth in our
+        # frame is -PHIC; where our AoLP lies near the 0 / pi wrap, medians of it "as a number" differ
+        phi, ref = np.asarray(ours.maps["phi"], float), -theirs["PHIC"]
+        diff = np.abs(np.angle(np.exp(1j * (phi - ref))))
+        ok = np.isfinite(diff)
+        aolp = np.asarray(ours.maps["aolp"], float)
+        near = ok & (np.minimum(aolp, np.pi - aolp) < 0.3)
+        far = ok & ~near
+        out["azimuth"] = {"median_abs_diff_rad": float(np.median(diff[ok])),
+                          "share_opposite": float(np.mean(diff[ok] > np.pi / 2)),
+                          "share_aolp_near_wrap": float(near.sum() / max(ok.sum(), 1)),
+                          "median_abs_diff_near_wrap_rad": float(np.median(diff[near])) if near.any() else float("nan"),
+                          "median_abs_diff_elsewhere_rad": float(np.median(diff[far])) if far.any() else float("nan"),
+                          "share_opposite_elsewhere": float(np.mean(diff[far] > np.pi / 2)) if far.any() else float("nan")}
     return out
 
 
@@ -790,9 +805,16 @@ def run_study(script_dir: Path, out: Path, *, scene: str, roi: tuple[int, int, i
     stages: dict[str, Any] = {}
     for k in ("angle", "anglec", "anglecf"):
         stages[k] = angle_agreement(theirs[k], ours[k]) if k in ours else {"ours": "no such stage in this method"}
-    stages["n_s"] = {"theirs": theirs["n2"], "ours": ours["n_s"], "difference": ours["n_s"] - theirs["n2"]}
+    iors = [float(o.get("ior", float("nan"))) for o in truth.objects if o.get("score", True)]
+    stages["n_s"] = {"theirs": theirs["n2"], "ours": ours["n_s"], "difference": ours["n_s"] - theirs["n2"],
+                     "truth_ior": iors[0] if iors else float("nan")}
     stages["depth"] = depth_agreement(theirs["ABDM"], ours["depth_cm"])
     stages["diagnosis"] = diagnose(theirs, result, cam, script_cost)
+    # our method with the script's index (a one-step search at n2): what remains of the depth difference
+    forced = dataclasses.replace(cam, reconstruction=cam.reconstruction.updated(
+        ns_start=float(theirs["n2"]), ns_steps=(1e-7,), ns_step_counts=(1,)))
+    same_ns = our_stages(reconstruct(frame_back, forced, method=method), geometry)
+    stages["depth_at_script_index"] = {"n_s": same_ns["n_s"], **depth_agreement(theirs["ABDM"], same_ns["depth_cm"])}
     z_win = window_truth_depth(truth.z, geometry)
     stages["convention"] = {"median_rel_depth_error": convention_check(theirs["angle"], z_win, camera.calibration),
                             "windows": int(np.isfinite(theirs["angle"]).sum())}
@@ -857,7 +879,8 @@ def format_report(d: dict[str, Any]) -> str:
         else:
             lines.append(f"| `{k}` | {a['ours']} | | | |")
     n = s["n_s"]
-    lines.append(f"| `n2` (n_s) | script {_f(n['theirs'], '.4f')}, ours {_f(n['ours'], '.4f')} | {_f(abs(n['difference']), '.4f')} | | "
+    lines.append(f"| `n2` (n_s) | script {_f(n['theirs'], '.4f')}, ours {_f(n['ours'], '.4f')} (true index "
+                 f"{_f(n.get('truth_ior'), '.3f')}) | {_f(abs(n['difference']), '.4f')} | | "
                  f"{'yes' if abs(n['difference']) <= TARGET_NS else 'no'} (<= {TARGET_NS}) |")
     dp = s["depth"]
     if "mean_rel" in dp:
@@ -905,6 +928,18 @@ def format_report(d: dict[str, Any]) -> str:
                          f"our tile means of the script's `DoP` against its `doplr` (`imresize` to the cell grid) "
                          f"{_f(dl['cells_tile_mean_of_script_DoP_vs_doplr_median_abs'], '.4f')}, ours against `doplr` "
                          f"{_f(dl['cells_ours_vs_doplr_median_abs'], '.4f')}.")
+    az = (dg or {}).get("azimuth")
+    if az:
+        lines.append(f"- azimuth (the script's is -PHIC in our frame): median |difference| "
+                     f"{_f(az['median_abs_diff_rad'], '.3f')} rad, opposite (> 90 deg) on {_f(100 * az['share_opposite'], '.1f')} % "
+                     f"of the pixels; where our AoLP is within 0.3 rad of its 0 / pi wrap ({_f(100 * az['share_aolp_near_wrap'], '.0f')} %) "
+                     f"{_f(az['median_abs_diff_near_wrap_rad'], '.3f')} rad, elsewhere {_f(az['median_abs_diff_elsewhere_rad'], '.3f')} rad "
+                     f"and {_f(100 * az['share_opposite_elsewhere'], '.1f')} % opposite.")
+    ds = s.get("depth_at_script_index")
+    if ds and "mean_rel" in ds:
+        lines += ["", f"Our method with the script's index forced (n_s = {_f(ds['n_s'], '.3f')}): depth against `ABDM` "
+                  f"{_f(100 * ds['mean_rel'], '.4f')} % mean, {_f(100 * ds['max_rel'], '.3f')} % at most, "
+                  f"{_f(100 * ds['within_target'], '.0f')} % of the superpixels within {100 * TARGET_DEPTH_REL:g} %."]
     sec = s["section"]
     t = d["timings_s"]
     lines += ["",
