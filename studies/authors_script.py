@@ -528,6 +528,7 @@ def diagnose(theirs: dict[str, Any], ours, camera, script_cost: np.ndarray | Non
     our steps fed the script's input to that step, so that each difference is measured alone."""
     from em3d_core.completion import moving_mean_fill, trim_around_mean
     from em3d_core.reconstruct.surface_index import _zeniths, script_cell_zeniths
+    from em3d_core.script_cepstrum import imgaussfilt
     from em3d_core.surface_index import descend_index
     from scipy import ndimage
 
@@ -541,21 +542,20 @@ def diagnose(theirs: dict[str, Any], ours, camera, script_cost: np.ndarray | Non
     out["trim"] = {"cells_differing_ours": int((kept(mine) != kept(anglec)).sum()),
                    "cells_differing_column_means": int((kept(col) != kept(anglec)).sum()),
                    "kept_script": int(kept(anglec).sum())}
-    # completion: the fill (45 along columns, 6 along rows) and the Gaussian (19 taps for sigma 4.7 with
-    # truncate = 2, MATLAB's 2 ceil(2 sigma) + 1 = 21)
+    # completion: the fill (45 along columns, 6 along rows) and the Gaussian (MATLAB's 2 ceil(2 sigma) + 1
+    # taps; scipy's truncate = 2 would give 19 for sigma 4.7, not 21)
     filled = moving_mean_fill(moving_mean_fill(anglec, ps.fill_cells[0], axis=0), ps.fill_cells[1], axis=1)
     if not np.isfinite(filled).all():
         filled = np.where(np.isfinite(filled), filled, np.nanmean(anglec))
-    ours_smooth = ndimage.gaussian_filter(filled, ps.smooth_sigma_cells, mode="nearest", truncate=2.0)
-    radius = [int(np.ceil(2 * s)) for s in ps.smooth_sigma_cells]
-    matlab_smooth = ndimage.gaussian_filter(filled, ps.smooth_sigma_cells, mode="nearest", radius=radius)
+    truncated = ndimage.gaussian_filter(filled, ps.smooth_sigma_cells, mode="nearest", truncate=2.0)
     out["completion"] = {"fill_vs_shim_max_deg": float(np.nanmax(np.abs(filled - theirs["em3d_fill_shim"]))),
                          "statistics_fillmissing_vs_shim_max_deg": float(np.nanmax(np.abs(
                              theirs["em3d_fill_statistics"] - theirs["em3d_fill_shim"]))),
-                         "gaussian_truncate2_vs_script_max_deg": float(np.max(np.abs(ours_smooth - anglecf))),
-                         "gaussian_matlab_size_vs_script_max_deg": float(np.max(np.abs(matlab_smooth - anglecf))),
-                         "taps_ours": [2 * int(2 * s + 0.5) + 1 for s in ps.smooth_sigma_cells],
-                         "taps_matlab": [2 * r + 1 for r in radius]}
+                         "gaussian_ours_vs_script_max_deg": float(np.max(np.abs(
+                             imgaussfilt(filled, ps.smooth_sigma_cells) - anglecf))),
+                         "gaussian_truncate2_vs_script_max_deg": float(np.max(np.abs(truncated - anglecf))),
+                         "taps_matlab": [2 * int(np.ceil(2 * s)) + 1 for s in ps.smooth_sigma_cells],
+                         "taps_truncate2": [2 * int(2 * s + 0.5) + 1 for s in ps.smooth_sigma_cells]}
     # level: AVD2, the mean completed depth over the confident cells
     dedh, cm = theirs["DEDH"], theirs["CM"] > 0
     col_means = [dedh[cm[:, j], j].mean() for j in range(dedh.shape[1]) if cm[:, j].any()]
@@ -588,18 +588,18 @@ def diagnose(theirs: dict[str, Any], ours, camera, script_cost: np.ndarray | Non
         from em3d_core.reconstruct.surface_index import script_cell_dolp
         dolp = np.asarray(ours.maps["dolp"], float)
         both = np.isfinite(dolp) & np.isfinite(theirs["DoP"])
-        cells_theirs_dop = script_cell_dolp(theirs["DoP"], ours.cue, 2)
-        cells_ours = script_cell_dolp(dolp, ours.cue, 2)
+        cells_theirs_dop = script_cell_dolp(theirs["DoP"], theirs["doplr"].shape)
+        cells_ours = script_cell_dolp(dolp, theirs["doplr"].shape)
         if cells_ours.shape == theirs["doplr"].shape:
             tile = cells_theirs_dop[cm]
-            ns["ours_cost_tile_mean_of_script_DoP"] = descend_index(
+            ns["ours_cost_tile_means_of_script_DoP"] = descend_index(
                 lambda n: abs(float(np.sum(_zeniths(np.clip(tile, 0, 1), n) - g[cm]))), ps.ns_start, steps, counts)
             ns["ours_cost_our_cells"] = descend_index(
                 lambda n: abs(float(np.sum(_zeniths(np.clip(cells_ours[cm], 0, 1), n) - theta_ours[cm]))),
                 ps.ns_start, steps, counts)
             out["dolp"] = {"map_median_abs_diff": float(np.median(np.abs(dolp[both] - theirs["DoP"][both]))),
                            "map_median_script": float(np.median(theirs["DoP"][both])),
-                           "cells_tile_mean_of_script_DoP_vs_doplr_median_abs": float(np.nanmedian(np.abs(
+                           "cells_tile_means_of_script_DoP_vs_doplr_median_abs": float(np.nanmedian(np.abs(
                                cells_theirs_dop - theirs["doplr"]))),
                            "cells_ours_vs_doplr_median_abs": float(np.nanmedian(np.abs(cells_ours - theirs["doplr"])))}
     if ours is not None and ours.maps.get("phi") is not None and ours.maps["phi"].shape == theirs["PHIC"].shape:
@@ -903,9 +903,9 @@ def format_report(d: dict[str, Any]) -> str:
                   f"(of {dg['trim']['kept_script']} kept);",
                   f"- fill: our moving-mean fill against the shim {_f(c['fill_vs_shim_max_deg'], '.2g')} deg; "
                   f"octave-statistics' own `fillmissing` against the shim {_f(c['statistics_fillmissing_vs_shim_max_deg'], '.2g')} deg;",
-                  f"- Gaussian of the filled angles: ours ({c['taps_ours']} taps: truncate = 2) against the script's "
-                  f"`anglecf` {_f(c['gaussian_truncate2_vs_script_max_deg'], '.2g')} deg at most; with MATLAB's "
-                  f"{c['taps_matlab']} taps {_f(c['gaussian_matlab_size_vs_script_max_deg'], '.2g')} deg;",
+                  f"- Gaussian of the filled angles: ours (`script_cepstrum.imgaussfilt`, MATLAB's {c['taps_matlab']} taps) "
+                  f"against the script's `anglecf` {_f(c['gaussian_ours_vs_script_max_deg'], '.2g')} deg at most; scipy's "
+                  f"truncate = 2 ({c['taps_truncate2']} taps) {_f(c['gaussian_truncate2_vs_script_max_deg'], '.2g')} deg;",
                   f"- level `AVD2`: the script's mean of the column means {_f(lv['script_AVD2_cm'], '.4f')} cm, the mean "
                   f"over all confident cells {_f(lv['all_cells_mean_cm'], '.4f')} cm ({_f(1e6 * lv['difference_rel'], '.1f')} ppm);",
                   f"- depth zeniths on the cells: the script's slope |grad z| x pw used as an angle (median "
@@ -916,9 +916,9 @@ def format_report(d: dict[str, Any]) -> str:
                   f"slopes {_f(ns['ours_cost_script_inputs'], '.4f')} (the costs differ only below n = "
                   f"{_f(ns.get('cost_differs_below_n'), '.3f')}), with arctan of the slopes {_f(ns['ours_cost_arctan_slopes'], '.4f')}, "
                   f"with our zeniths of the script's completed depth {_f(ns['ours_cost_our_zeniths'], '.4f')}."]
-        if "ours_cost_tile_mean_of_script_DoP" in ns:
-            lines.append(f"- index from cell DoLP as we take it (tile means at the window centres) of the script's `DoP`, "
-                         f"with the script's slopes: {_f(ns['ours_cost_tile_mean_of_script_DoP'], '.4f')}; ours from our "
+        if "ours_cost_tile_means_of_script_DoP" in ns:
+            lines.append(f"- index from cell DoLP as we take it (the means of the whole grid's gv x gu tiles) of the script's "
+                         f"`DoP`, with the script's slopes: {_f(ns['ours_cost_tile_means_of_script_DoP'], '.4f')}; ours from our "
                          f"cells throughout (our DoLP, our zeniths of the script's completed depth): "
                          f"{_f(ns['ours_cost_our_cells'], '.4f')}.")
         if "dolp" in dg:
@@ -926,7 +926,7 @@ def format_report(d: dict[str, Any]) -> str:
             lines.append(f"- DoLP: ours against the script's `DoP` on the superpixel grid, median |diff| "
                          f"{_f(dl['map_median_abs_diff'], '.4f')} (its median {_f(dl['map_median_script'], '.4f')}); on the cells, "
                          f"our tile means of the script's `DoP` against its `doplr` (`imresize` to the cell grid) "
-                         f"{_f(dl['cells_tile_mean_of_script_DoP_vs_doplr_median_abs'], '.4f')}, ours against `doplr` "
+                         f"{_f(dl['cells_tile_means_of_script_DoP_vs_doplr_median_abs'], '.4f')}, ours against `doplr` "
                          f"{_f(dl['cells_ours_vs_doplr_median_abs'], '.4f')}.")
     az = (dg or {}).get("azimuth")
     if az:
