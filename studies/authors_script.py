@@ -985,6 +985,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if not (args.script_dir / SCRIPT_NAME).is_file():
             raise InputError(f"holds no {SCRIPT_NAME}", path=args.script_dir, field="--script-dir")
+        find_octave()                    # before anything is written: without Octave, say how to install it
         out = prepare_out_dir(args.out, list(OUTPUTS), force=args.force)
         data = run_study(args.script_dir, out, scene=args.scene, roi=args.roi, spp=args.spp, method=args.method,
                          timeout_s=args.timeout, reuse_octave=args.reuse_octave,
