@@ -223,3 +223,15 @@ def test_the_convention_check_tells_the_right_map_from_the_others():
     got = convention_check(theirs, z_win, cal)
     assert got["ours = 90 - theirs"] < 1e-9
     assert min(v for k, v in got.items() if k != "ours = 90 - theirs" and np.isfinite(v)) > 0.05
+
+
+def test_without_octave_the_study_says_how_to_install_it_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    import studies.authors_script as study
+
+    (tmp_path / "their").mkdir()
+    (tmp_path / "their" / "EM3D_experiment.m").write_text("close all; clear;\n")
+    monkeypatch.setattr(study.shutil, "which", lambda name: None)
+    assert study.main(["--script-dir", str(tmp_path / "their"), "--out", str(tmp_path / "out")]) == 2
+    assert "apt-get install octave octave-image octave-statistics" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+    assert study.main(["--script-dir", str(tmp_path), "--out", str(tmp_path / "out")]) == 2   # no script there
