@@ -12,6 +12,7 @@ import hashlib
 import importlib.util
 import json
 import os
+import tomllib
 from functools import lru_cache
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -67,11 +68,17 @@ def simulation_key(scene_dict: dict[str, Any], camera_toml: str, *, seed: int | 
     ----------
     scene_dict : the resolved scene (``Scene.to_dict()``); its ``path`` is ignored and every file path
         inside it is replaced by the file's SHA-256, so moving a checkout keeps the cache valid.
-    camera_toml : the camera file text the simulator starts from (``camera_to_toml(scene.build_camera())``).
+    camera_toml : the camera file text the simulator starts from (``camera_to_toml(scene.build_camera())``);
+        the file it names, ``calibration.psf_stack`` (an absolute path in a preset's camera), counts by
+        its SHA-256 too, not by where the checkout lies.
     seed : the noise seed, when it is not the scene's own.
     """
     clean = _with_file_digests({k: v for k, v in scene_dict.items() if k != "path"})
-    payload = json.dumps({"scene": clean, "camera": camera_toml, "seed": seed,
+    camera = tomllib.loads(camera_toml)
+    stack = camera.get("calibration", {}).get("psf_stack")
+    if isinstance(stack, str) and stack and Path(stack).is_file():
+        camera["calibration"]["psf_stack"] = file_digest(stack)
+    payload = json.dumps({"scene": clean, "camera": camera, "seed": seed,
                           "simulator": simulator_version()}, sort_keys=True, default=str)
     return hashlib.sha256(payload.encode()).hexdigest()[:24]
 

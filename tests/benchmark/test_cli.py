@@ -57,6 +57,22 @@ def test_cache_key_follows_content(tmp_path):
     assert key(base) != key(Run(name="p", scene="distance_plane", roi=(1200, 1000, 48, 48), spp=2))
 
 
+def test_cache_key_follows_the_psf_stack_content_not_its_path(tmp_path):
+    """A preset camera names its PSF stack by absolute path: a second checkout (another path, the same
+    bytes) keeps the key, a stack of other bytes changes it."""
+    from benchmark.cache import simulation_key
+
+    a, b, c = tmp_path / "a.npz", tmp_path / "elsewhere.npz", tmp_path / "other.npz"
+    a.write_bytes(b"stack")
+    b.write_bytes(b"stack")
+    c.write_bytes(b"another stack")
+    cam = '[calibration]\na_rad = 1.0\npsf_stack = "{}"\n'
+    scene = {"name": "s", "objects": []}
+    assert simulation_key(scene, cam.format(a)) == simulation_key(scene, cam.format(b))
+    assert simulation_key(scene, cam.format(a)) != simulation_key(scene, cam.format(c))
+    assert simulation_key(scene, cam.format(a)) != simulation_key(scene, cam.format(a).replace("1.0", "2.0"))
+
+
 # ------------------------------------------------------------------- gates that cannot pass vacuously
 def _never_run(monkeypatch):
     """Make running a suite an error: a refused gates file must be refused before any work."""
