@@ -20,12 +20,12 @@ from typing import Callable
 
 import numpy as np
 
-from em3d_core.camera import Calibration, Camera, CueSettings, depth_from_angle
+from em3d_core.camera import Calibration, Camera, CueSettings, Sensor, depth_from_angle
 from em3d_core.cepstrum import cepstrum_rotation_batch, pool_neighbours, power_spectra
 from em3d_core.runtime import SharedWork, map_parallel
 
-__all__ = ["DepthCue", "s0_sliding_sum", "window_starts", "window_sums", "texture_snr", "texture_snr_grid",
-           "diffraction_depth"]
+__all__ = ["DepthCue", "frame_gain_e_per_count", "s0_sliding_sum", "window_starts", "window_sums", "texture_snr",
+           "texture_snr_grid", "diffraction_depth"]
 
 _CHUNK = 512  # windows per batch of FFTs (bounds memory: 512 x 96 x 96 float32 ~ 19 MB per buffer)
 _SHARED_BATCHES = 16  # at least this many batches when they are shared with another branch
@@ -104,6 +104,12 @@ def s0_sliding_sum(raw: np.ndarray, *, dark: float = 0.0) -> np.ndarray:
     if dark:
         s -= np.float32(4 * dark)
     return s
+
+
+def frame_gain_e_per_count(sensor: Sensor, counts_8bit: bool) -> float:
+    """Electrons per count of a frame of ``sensor``: an 8-bit frame of a deeper sensor carries counts
+    scaled by 255 / max_count, so each of its counts holds max_count / 255 of the sensor's."""
+    return sensor.gain_e_per_count * (sensor.max_count / 255.0 if counts_8bit else 1.0)
 
 
 def window_starts(n: int, window: int, stride: int) -> np.ndarray:
@@ -258,8 +264,7 @@ def diffraction_depth(intensity: np.ndarray, camera: Camera, *, offset_px: float
     snr = np.zeros(n)
     sensor = camera.sensor
     if n:
-        # an 8-bit frame of a deeper sensor carries counts scaled by 255 / max_count
-        gain = sensor.gain_e_per_count * (sensor.max_count / 255.0 if counts_8bit else 1.0)
+        gain = frame_gain_e_per_count(sensor, counts_8bit)
         view = np.lib.stride_tricks.sliding_window_view(img, (win, win))
         vv, uu = np.meshgrid(sv, su, indexing="ij")
         vv, uu = vv.ravel(), uu.ravel()

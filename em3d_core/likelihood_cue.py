@@ -21,7 +21,7 @@ import numpy as np
 
 from em3d_core.camera import Camera, CueSettings
 from em3d_core.cue_bound import raw_noise_var
-from em3d_core.depth_cue import DepthCue, texture_snr_grid, window_starts, window_sums
+from em3d_core.depth_cue import DepthCue, frame_gain_e_per_count, texture_snr_grid, window_starts, window_sums
 from em3d_core.dh_likelihood import LikelihoodSettings, fit_windows
 from em3d_core.dh_spectra import window_spectra
 from em3d_core.errors import InputError
@@ -95,7 +95,7 @@ def likelihood_depth(intensity: np.ndarray, camera: Camera, stack: PSFStack, *, 
     sv, su = window_starts(img.shape[0], win, stride), window_starts(img.shape[1], win, stride)
     gv, gu = sv.size, su.size
     spectra = window_spectra(stack, win, taper_alpha=cfg.likelihood_taper, max_freq=MAX_FREQ, group_above=GROUP_ABOVE)
-    gain = sensor.gain_e_per_count * (sensor.max_count / 255.0 if counts_8bit else 1.0)
+    gain = frame_gain_e_per_count(sensor, counts_8bit)
     n = gv * gu
     fields = ("position", "depth_m", "sigma_m", "llr")
     out = {f: np.full(n, np.nan) for f in fields}

@@ -14,7 +14,8 @@ from scipy import signal
 
 from em3d_core.camera import Camera, Reconstruction, depth_from_angle
 from em3d_core.completion import reject_far_from_median, reject_outliers, rescue_agreeing
-from em3d_core.depth_cue import DepthCue, diffraction_depth, s0_sliding_sum, texture_snr_grid, window_starts
+from em3d_core.depth_cue import (DepthCue, diffraction_depth, frame_gain_e_per_count, s0_sliding_sum,
+                                 texture_snr_grid, window_starts)
 from em3d_core.script_cepstrum import script_angles_deg, to_package_angle_rad
 from em3d_core.polarimetry import dark_level
 from em3d_core.reconstruct.grid import inside_cells
@@ -84,7 +85,7 @@ def script_cue(raw: np.ndarray, camera: Camera) -> DepthCue:
     raw_depth = depth_from_angle(ang, cal)
     conf = (1.0 - spots.third / (1.0 + spots.second)).reshape(shape) if spots.valid.size else np.zeros(shape)
     valid = spots.valid.reshape(shape) & np.isfinite(raw_depth)
-    gain = sensor.gain_e_per_count * (sensor.max_count / 255.0 if raw.dtype == np.uint8 and sensor.bit_depth > 8 else 1.0)
+    gain = frame_gain_e_per_count(sensor, raw.dtype == np.uint8 and sensor.bit_depth > 8)
     snr = (texture_snr_grid(img, sv, su, win, gain_e_per_count=gain, read_noise_e=sensor.read_noise_e)
            if sv.size and su.size else np.zeros(shape))
     sep_px = np.hypot(spots.du_px, spots.dv_px).reshape(shape) / 2.0      # the two spots are +d and -d
