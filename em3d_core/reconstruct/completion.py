@@ -49,6 +49,14 @@ class ScriptCells:
     depth_m: np.ndarray
     confident: np.ndarray
 
+    @property
+    def level_m(self) -> float:
+        """The completed depth's mean over the confident cells (m; the script's ``AVD2``, its final
+        level); NaN where none has a depth."""
+        z = self.depth_m[self.confident]
+        z = z[np.isfinite(z)]
+        return float(z.mean()) if z.size else float("nan")
+
 
 def complete_segments(seg: Segmentation, cue: DepthCue, rv: np.ndarray, ru: np.ndarray, b: int,
                       cfg: Reconstruction, *, improved: bool) -> Completion:
@@ -92,11 +100,19 @@ def _complete_one(k: int, completed: np.ndarray, labels: np.ndarray, region_cell
         with np.errstate(invalid="ignore"):
             weights = 1.0 / np.square(np.maximum(cue.sigma_m, 1e-4 * cue.raw_depth_m))
     filled = complete_depth(vals, region_cells, sigma=cfg.completion.completion_sigma_px, weights=weights)
-    # extend beyond the segment's cells (nearest) so that interpolation at its border stays its own
-    ok = np.isfinite(filled)
-    _, (iy, ix) = ndimage.distance_transform_edt(~ok, return_indices=True)
-    fill_box(completed, seg, filled[iy, ix], rv, ru)
+    _fill_segment(completed, seg, filled, rv, ru)
     return n
+
+
+def _fill_segment(completed: np.ndarray, seg: np.ndarray, cells: np.ndarray, rv: np.ndarray, ru: np.ndarray) -> None:
+    """``completed[seg]`` from the completed cue cells ``cells`` (gv, gu), bilinearly at the working grid's
+    cell coordinates ``rv``, ``ru``; the cells without a depth first take their nearest cell's, so that
+    interpolation at the segment's border stays its own. Nothing where no cell has a depth."""
+    ok = np.isfinite(cells)
+    if not ok.any():
+        return
+    _, (iy, ix) = ndimage.distance_transform_edt(~ok, return_indices=True)
+    fill_box(completed, seg, cells[iy, ix], rv, ru)
 
 
 def script_complete_segments(seg: Segmentation, cue: DepthCue, rv: np.ndarray, ru: np.ndarray, cal: Calibration,
@@ -134,9 +150,5 @@ def script_complete_segments(seg: Segmentation, cue: DepthCue, rv: np.ndarray, r
         smooth = imgaussfilt(filled, ps.smooth_sigma_cells)
         depth_cells = depth_from_angle(to_package_angle_rad(smooth), cal)
         cells[k] = ScriptCells(trimmed, smooth, depth_cells, np.isfinite(trimmed))
-        ok = np.isfinite(depth_cells)
-        if not ok.any():
-            continue
-        _, (iy, ix) = ndimage.distance_transform_edt(~ok, return_indices=True)
-        fill_box(completed, labels == k, depth_cells[iy, ix], rv, ru)
+        _fill_segment(completed, labels == k, depth_cells, rv, ru)
     return Completion(completed, counts, cells)

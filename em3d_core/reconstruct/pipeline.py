@@ -146,13 +146,9 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
             work.run()
         return out
 
-    def script_cue_branch():
+    def script_cue_branch():        # (check_frame has refused a camera without a calibration)
         t0 = time.perf_counter()
-        if camera.calibration is None:
-            raise InputError("the camera has no [calibration]; run `em3d psf` or use a calibrated camera file",
-                             field="calibration")
-        out = script_cue(raw, camera)
-        return out, None, time.perf_counter() - t0
+        return script_cue(raw, camera), None, time.perf_counter() - t0
 
     pol, (cue, cue_level, t_cue) = map_parallel(lambda branch: branch(), [
         polarimetry_then_cue,
@@ -207,10 +203,8 @@ def reconstruct(raw: np.ndarray, camera: Camera, *, mask: np.ndarray | None = No
         if cue_level is not None:
             depth = relevel(depth, seg.labels, cue_level, b, cfg)
     elif solvable.any():
-        levels = None
-        if script:      # the completed depth's mean over the confident cells (the script's AVD2)
-            levels = {k: float(np.nanmean(c.depth_m[c.confident])) for k, c in completion.cells.items()
-                      if np.isfinite(c.depth_m[c.confident]).any()}
+        levels = ({k: c.level_m for k, c in completion.cells.items() if np.isfinite(c.level_m)} if script
+                  else None)
         depth = integrate_paper(index.normals, completion.depth, seg.labels, solvable, camera, b, levels)
     if improved and mask is None and camera.calibration is not None:
         # the pixels beside a depth discontinuity whose side the DH blur hides get no depth, not a wrong one
