@@ -36,12 +36,7 @@ def polarization(raw: np.ndarray, camera: Camera, method: str, cfg: Reconstructi
     sensor = camera.sensor
     top = 255 if np.asarray(raw).dtype == np.uint8 else sensor.max_count
     if method == "paper":
-        planes = split_mosaic(raw, sensor.mosaic, dtype=np.float32)
-        sat = np.any(planes >= top, axis=0)
-        dark = dark_level(raw, camera)
-        if dark:
-            planes -= np.float32(dark)
-        s = st.stokes_from_intensities(planes)
+        s, sat = _superpixel_stokes(raw, camera, top)
         dolp, aolp = st.dolp(s), st.aolp(s)
         m = cfg.polarimetry.median_size_px
         if m > 1:
@@ -57,18 +52,24 @@ def polarization(raw: np.ndarray, camera: Camera, method: str, cfg: Reconstructi
             aolp = ndimage.median_filter(aolp.astype(np.float32), cfg.polarimetry.median_size_px).astype(np.float64)
         sat = ndimage.maximum_filter(np.asarray(raw) >= top, size=3)
         return pol.s0, dolp, aolp, 1, sat
-    planes = split_mosaic(raw, sensor.mosaic, dtype=np.float32)
-    sat = np.any(planes >= top, axis=0)
-    dark = dark_level(raw, camera)
-    if dark:
-        planes -= np.float32(dark)
-    s = st.correct_extinction(st.stokes_from_intensities(planes), transmission=sensor.polarizer_transmission,
-                              extinction_ratio=sensor.extinction_ratio)
+    s, sat = _superpixel_stokes(raw, camera, top)
+    s = st.correct_extinction(s, transmission=sensor.polarizer_transmission, extinction_ratio=sensor.extinction_ratio)
     if cfg.polarimetry.stokes_sigma_px > 0:
         s = np.stack(map_parallel(lambda c: ndimage.gaussian_filter(c, cfg.polarimetry.stokes_sigma_px), list(s)))
     dolp = st.dolp(s).astype(np.float64)
     aolp = st.aolp(s).astype(np.float64)
     return s[0].astype(np.float64), dolp, aolp, 2, sat
+
+
+def _superpixel_stokes(raw: np.ndarray, camera: Camera, top: float) -> tuple[np.ndarray, np.ndarray]:
+    """Stokes (3, H/2, W/2) float32 of the 2 x 2 superpixels, dark level off, channels as they are (no
+    extinction correction), and the superpixels holding a sample at ``top`` (saturated)."""
+    planes = split_mosaic(raw, camera.sensor.mosaic, dtype=np.float32)
+    sat = np.any(planes >= top, axis=0)
+    dark = dark_level(raw, camera)
+    if dark:
+        planes -= np.float32(dark)
+    return st.stokes_from_intensities(planes), sat
 
 
 @dataclass
