@@ -147,12 +147,16 @@ def mutate_toml(path: Path, base: dict, mutation: tuple, *, keep: tuple = ()) ->
 
 
 # ----------------------------------------------------------------------------------- mutated TOML
+def _mutated_camera(base, d: Path, mutation: tuple) -> tuple[Path, str]:
+    """``d`` with ``d/camera.toml``: the base simulation's camera file under ``mutation``; and its kind."""
+    cam = tomllib.loads((base["sim"] / "camera.toml").read_text())
+    return d, mutate_toml(d / "camera.toml", cam, mutation)
+
+
 @fuzz(24)
 @given(mutation=TOML_MUTATION)
 def test_reconstruct_with_a_mutated_camera_file(base, tmp_path_factory, mutation):
-    d = tmp_path_factory.mktemp("cam")
-    cam = tomllib.loads((base["sim"] / "camera.toml").read_text())
-    kind = mutate_toml(d / "camera.toml", cam, mutation)
+    d, kind = _mutated_camera(base, tmp_path_factory.mktemp("cam"), mutation)
     res = run("reconstruct", base["sim"] / "raw.png", "--camera", d / "camera.toml", "--out", d / "rec",
               "--no-figures", "--no-progress")
     check(res, f"reconstruct camera: {kind}", lambda: whole(d / "rec", ["depth.exr", "normals.exr", "result.json"],
@@ -164,9 +168,7 @@ def test_reconstruct_with_a_mutated_camera_file(base, tmp_path_factory, mutation
 @fuzz(8)
 @given(mutation=TOML_MUTATION)
 def test_polarimetry_with_a_mutated_camera_file(base, tmp_path_factory, mutation):
-    d = tmp_path_factory.mktemp("polcam")
-    cam = tomllib.loads((base["sim"] / "camera.toml").read_text())
-    kind = mutate_toml(d / "camera.toml", cam, mutation)
+    d, kind = _mutated_camera(base, tmp_path_factory.mktemp("polcam"), mutation)
     res = run("polarimetry", base["sim"] / "raw.png", "--camera", d / "camera.toml", "--out", d / "pol")
     check(res, f"polarimetry camera: {kind}", lambda: whole(d / "pol", ["polarimetry.exr", "polarimetry.json"],
                                                              "polarimetry"))
