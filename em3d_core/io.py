@@ -140,21 +140,22 @@ def output_set(out: str | Path, names: list[str], *, force: bool, kind: str,
         warnings.warn(f"{out}: holds an incomplete set of `em3d {kind}` outputs (an interrupted run); "
                       f"replacing it", RuntimeWarning, stacklevel=3)
     created = not out.exists()
-    prepare_out_dir(out, list(names) + list(stale), force=force or incomplete)
-    before = _file_states(out, list(names) + list(stale))
+    tracked = list(names) + list(stale)
+    prepare_out_dir(out, tracked, force=force or incomplete)
+    before = _file_states(out, tracked)
     with atomic_path(marker) as tmp:
         tmp.write_text(f"`em3d {kind}` is writing this folder's outputs ({', '.join(names)}), or was "
                        f"interrupted doing so: rerun it to replace them.\n")
     try:
         yield out
     except BaseException:
-        if not incomplete and _file_states(out, list(names) + list(stale)) == before:   # nothing written
+        if not incomplete and _file_states(out, tracked) == before:   # nothing written
             marker.unlink(missing_ok=True)
             if created:
                 with contextlib.suppress(OSError):
                     out.rmdir()
         raise
-    after = _file_states(out, list(names) + list(stale))
+    after = _file_states(out, tracked)
     for rel, state in before.items():
         if after.get(rel) == state:                  # the old set's file, not rewritten: stale
             (out / rel).unlink(missing_ok=True)
